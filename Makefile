@@ -1,0 +1,33 @@
+# Quick start: `make demo` (generate + summarise a small dataset), `make test`.
+# Both create .venv/ and install everything through `make install` on first use.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+STAMP := $(VENV)/.installed
+
+.PHONY: install demo test bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	# CPU build of torch first, so no dependency pulls a CUDA build.
+	$(PIP) install -q torch==2.13.0
+	# holosoma ships the pretrained ONNX walking policies; its heavy runtime deps are not needed.
+	$(PIP) install -q --no-deps holosoma-inference==0.1.3
+	$(PIP) install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: install
+	$(VENV)/bin/falldata demo
+
+test: install
+	$(PY) -m pytest
+
+bench: install
+	$(PY) bench/generate.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info
