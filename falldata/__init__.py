@@ -1,0 +1,9 @@
+"""falldata: simulated Unitree G1 fall trajectories, labels, predictors and damage metrics.
+
+Data flows one way: simulate -> record -> store -> label -> learn -> view.
+"""
+
+__version__ = "0.1.0"
+
+#: Version of the on-disk dataset layout (meta/falldata.json, column set, units).
+SCHEMA_VERSION = "1.0"

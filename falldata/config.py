@@ -1,0 +1,47 @@
+"""Typed configuration of fall generation. Units are in the field names."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """Timing of one perturbed episode (seconds)."""
+
+    warmup_s: tuple[float, float] = (1.0, 2.5)     # nominal walking before the factors' onset
+    onset_jitter_s: float = 0.2                    # each factor's onset = common onset + U[0, jitter]
+    recovery_window_s: float = 4.0                 # no impact this long after the last onset = recovered
+    post_impact_s: float = 0.5                     # recorded after the impact
+    command_resample_s: float = 0.0                # 0 = one velocity command per episode
+    stand_probability: float = 0.1                 # share of episodes commanded to stand still
+    initial_height_m: float = 0.78                 # pelvis height at reset, default pose
+    slip_wait_s: float = 0.5                       # foot slip waits this long for a stance foot
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Everything that determines the episodes' data (hashed into the dataset manifest)."""
+
+    seed: int = 0
+    max_factors: int = 3
+    policy: str = "ppo"
+    policy_sha256: str = ""
+    robot_sha256: str = ""
+    factor_table: dict = field(default_factory=dict)
+    episodes_per_shard: int = 16
+    episode: EpisodeConfig = EpisodeConfig()
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    def config_hash(self) -> str:
+        """Hash of the data-determining config: a dataset only ever resumes with the same one.
+
+        The policy and robot enter by content hash, not by path.
+        """
+        payload = self.to_json()
+        payload.pop("policy")
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -1,0 +1,97 @@
+"""Where things live in a falldata dataset directory (a LeRobotDataset v3 layout).
+
+    DATASET/
+      meta/info.json                          LeRobot v3 manifest: fps, features, totals
+      meta/falldata.json                      falldata manifest: schema version, generator config,
+                                              robot/policy ids, units, shards with checksums
+      meta/stats.json                         per-feature mean/std/min/max/count
+      meta/tasks.parquet                      LeRobot task table (one task)
+      meta/episodes/chunk-XXX/file-XXX.parquet  one row per episode (falls, factors, impact)
+      meta/stats_parts/chunk-XXX/file-XXX.json  per-shard partial statistics
+      data/chunk-XXX/file-XXX.parquet         one row per 50 Hz step
+      mcap/episode_XXXXXX.mcap                optional MCAP exports
+      labels/NAME/...                         label sets (falldata label)
+
+Shard k is file k % CHUNK_SIZE of chunk k // CHUNK_SIZE, in data/, meta/episodes/ and
+meta/stats_parts/ alike.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from falldata.errors import FalldataError
+
+CHUNK_SIZE = 1000
+CODEBASE_VERSION = "v3.0"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+STATS_PART_PATH = "meta/stats_parts/chunk-{chunk_index:03d}/file-{file_index:03d}.json"
+INFO_PATH = "meta/info.json"
+MANIFEST_PATH = "meta/falldata.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+TEMP_SUFFIX = ".tmp"
+
+
+def shard_location(shard_index: int) -> dict[str, int]:
+    return {"chunk_index": shard_index // CHUNK_SIZE, "file_index": shard_index % CHUNK_SIZE}
+
+
+def shard_paths(root: Path, shard_index: int) -> dict[str, Path]:
+    loc = shard_location(shard_index)
+    return {
+        "data": root / DATA_PATH.format(**loc),
+        "episodes": root / EPISODES_PATH.format(**loc),
+        "stats": root / STATS_PART_PATH.format(**loc),
+    }
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_umask()
+
+
+def atomic_write_bytes(path: Path, payload: bytes) -> None:
+    """Write to a temporary name in the same folder, fsync, then rename over `path`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=TEMP_SUFFIX)
+    try:
+        os.fchmod(fd, _FILE_MODE)     # mkstemp creates 0600; give the usual permissions
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(payload)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(path: Path, payload: dict) -> None:
+    atomic_write_bytes(path, (json.dumps(payload, indent=2, sort_keys=False) + "\n").encode())
+
+
+def read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FalldataError(f"{path} not found: not a falldata dataset?") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise FalldataError(f"{path} is corrupted ({exc})") from None
+
+
+def remove_temp_files(root: Path) -> int:
+    """Delete leftovers of an interrupted write; returns how many were removed."""
+    count = 0
+    for tmp in root.rglob(f"*{TEMP_SUFFIX}"):
+        tmp.unlink(missing_ok=True)
+        count += 1
+    return count

@@ -1,0 +1,95 @@
+"""Read a falldata dataset: manifests, the episode table, and frames of one or all episodes.
+
+Plain pyarrow/polars do the work; nothing here is needed to read the files, it only adds
+validation and one-line errors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH, read_json
+from falldata.errors import FalldataError
+
+
+@dataclass
+class Dataset:
+    root: Path
+    info: dict
+    manifest: dict
+
+    @property
+    def shards(self) -> list[dict]:
+        return self.manifest["shards"]
+
+    def _read(self, relative: str, columns: Sequence[str] | None = None, filters=None) -> pa.Table:
+        path = self.root / relative
+        try:
+            return pq.read_table(path, columns=list(columns) if columns else None, filters=filters)
+        except FileNotFoundError:
+            raise FalldataError(f"dataset {self.root}: missing shard file {relative}") from None
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise FalldataError(f"dataset {self.root}: corrupted shard {relative} ({str(exc).splitlines()[0]})") from None
+
+    def episodes(self) -> pl.DataFrame:
+        """One row per episode, in episode order."""
+        if not self.shards:
+            raise FalldataError(f"dataset {self.root} has no episodes yet")
+        tables = [self._read(s["episodes_file"]) for s in self.shards]
+        return pl.from_arrow(pa.concat_tables(tables)).sort("episode_index")
+
+    def episode_row(self, episode_index: int) -> dict:
+        rows = self.episodes().filter(pl.col("episode_index") == episode_index)
+        if rows.height == 0:
+            raise FalldataError(f"dataset {self.root} has no episode {episode_index}")
+        return rows.row(0, named=True)
+
+    def _shard_of(self, episode_index: int) -> dict:
+        for shard in self.shards:
+            if shard["first_episode"] <= episode_index < shard["first_episode"] + shard["episodes"]:
+                return shard
+        raise FalldataError(f"dataset {self.root} has no episode {episode_index}")
+
+    def episode_frames(self, episode_index: int, columns: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """Columns of one episode as numpy arrays [length, *shape] (list columns stacked)."""
+        shard = self._shard_of(episode_index)
+        table = self._read(shard["data_file"], columns, filters=[("episode_index", "=", episode_index)])
+        return table_to_numpy(table)
+
+    def frames(self, columns: Sequence[str] | None = None) -> pl.LazyFrame:
+        """All frames, lazily (polars scan over the data shards)."""
+        files = [str(self.root / s["data_file"]) for s in self.shards]
+        if not files:
+            raise FalldataError(f"dataset {self.root} has no episodes yet")
+        frame = pl.scan_parquet(files)
+        return frame.select(list(columns)) if columns else frame
+
+
+def table_to_numpy(table: pa.Table) -> dict[str, np.ndarray]:
+    out = {}
+    for name in table.column_names:
+        column = table.column(name).combine_chunks()
+        if isinstance(column.type, pa.FixedSizeListType):
+            values = column.flatten().to_numpy(zero_copy_only=False)
+            out[name] = values.reshape(len(column), column.type.list_size)
+        else:
+            out[name] = column.to_numpy(zero_copy_only=False)
+    return out
+
+
+def open_dataset(root: Path) -> Dataset:
+    root = Path(root)
+    if not root.is_dir():
+        raise FalldataError(f"dataset not found: {root}")
+    info = read_json(root / INFO_PATH)
+    manifest = read_json(root / MANIFEST_PATH)
+    if "schema_version" not in manifest or "shards" not in manifest:
+        raise FalldataError(f"{root / MANIFEST_PATH} is not a falldata manifest")
+    return Dataset(root=root, info=info, manifest=manifest)
