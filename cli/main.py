@@ -1,0 +1,161 @@
+"""The `falldata` command line (Typer). Each verb is a thin wrapper over a library function."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from falldata.errors import FalldataError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Simulated Unitree G1 fall data: generate, label, learn, view.",
+    pretty_exceptions_enable=False,
+)
+
+
+def _fail(message: str, code: int = 1) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _run(fn, *args, **kwargs):
+    """Call `fn`; a FalldataError becomes one line on stderr and exit code 1."""
+    try:
+        return fn(*args, **kwargs)
+    except FalldataError as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        _fail("interrupted; completed shards are kept and the next run resumes", 130)
+
+
+def _print_summary(summary, header: str = "dataset") -> None:
+    import numpy as np
+
+    impacts = np.asarray(summary.impact_times_s)
+    spread = (
+        f"impact time {impacts.mean():.2f} ± {impacts.std():.2f} s (min {impacts.min():.2f}, max {impacts.max():.2f})"
+        if impacts.size else "impact time: no falls"
+    )
+    typer.echo(
+        f"{header}: {summary.out_dir}\n"
+        f"  episodes {summary.episodes} (new {summary.new_episodes}), falls {summary.falls} "
+        f"({100 * summary.falls / max(summary.episodes, 1):.0f}%), invalid {summary.invalid}, frames {summary.frames}\n"
+        f"  {spread}\n"
+        f"  throughput {summary.episodes_per_s:.2f} episodes/s over {summary.elapsed_s:.1f} s"
+    )
+
+
+@app.command()
+def generate(
+    out_dir: Path = typer.Argument(..., help="Dataset directory (created, or resumed if it holds the same config)."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", help="Stop at this many episodes (falls + recoveries)."),
+    falls: Optional[int] = typer.Option(None, "--falls", help="Stop once this many episodes fell."),
+    factors: int = typer.Option(3, "--factors", help="Most failure factors combined in one trajectory, 1..3."),
+    seed: int = typer.Option(0, "--seed", help="Base seed; episode i uses (seed, i) alone."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
+    mcap: int = typer.Option(0, "--mcap", help="Also export the first N episodes as MCAP into OUT_DIR/mcap/."),
+    policy: str = typer.Option("ppo", "--policy", help="Nominal policy: ppo, fastsac, or PATH.onnx (see README contract)."),
+    robot_xml: Optional[Path] = typer.Option(None, "--robot-xml", help="MJCF with the G1 joint names (default: Menagerie G1)."),
+    factor_weights: Optional[Path] = typer.Option(
+        None, "--factor-weights", help="TOML/JSON co-occurrence table (default: falldata/factor_weights.toml)."),
+    shard_size: int = typer.Option(16, "--shard-size", help="Episodes per Parquet shard."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Simulate perturbed G1 walking episodes and store them as a LeRobot-v3 dataset.
+
+    Each episode walks nominally for 1.0-2.5 s, then 1..K failure factors start (sensor noise
+    2-10x, pelvis push up to 2 m/s forward and 1 m/s lateral, 1 m/s stance-foot slip, 0-15 cm
+    obstacles or terrain, 0-200 ms delay, 0.2-3x PD gains with a 10 cm CoM offset), and runs
+    to 0.5 s after ground impact, or 4 s without impact (recovered).
+    Default: --episodes 32 when neither --episodes nor --falls is given.
+    """
+    from falldata.generate import generate_dataset
+
+    if episodes is None and falls is None:
+        episodes = 32
+    if mcap < 0:
+        _fail("--mcap must be >= 0")
+    summary = _run(
+        generate_dataset, out_dir, episodes=episodes, falls=falls, max_factors=factors, seed=seed,
+        workers=workers, policy=policy, robot_xml=robot_xml, factor_weights=factor_weights,
+        episodes_per_shard=shard_size, progress=progress and sys.stderr.isatty(),
+    )
+    _print_summary(summary)
+    if mcap:
+        _export_first(out_dir, mcap)
+
+
+def _export_first(dataset_dir: Path, count: int, falls_first: bool = False) -> list[Path]:
+    """Export the first `count` episodes (falling ones first if `falls_first`)."""
+    from falldata.dataset.reader import open_dataset
+    from falldata.mcap_export import export_episode_mcap
+
+    episodes = _run(open_dataset, dataset_dir).episodes()
+    if falls_first:
+        episodes = episodes.sort(["fell", "episode_index"], descending=[True, False])
+    ids = episodes["episode_index"].to_list()[:count]
+    paths = []
+    for episode_index in ids:
+        path = dataset_dir / "mcap" / f"episode_{episode_index:06d}.mcap"
+        paths.append(_run(export_episode_mcap, dataset_dir, episode_index, path))
+        typer.echo(f"  wrote {path}")
+    return paths
+
+
+@app.command("export-mcap")
+def export_mcap(
+    dataset: Path = typer.Argument(..., help="Dataset directory."),
+    episode: int = typer.Option(..., "--episode", help="Episode index."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output .mcap (default: DATASET/mcap/episode_ID.mcap)."),
+) -> None:
+    """Export one episode as MCAP (Foxglove FrameTransforms + joint states, contacts, events)."""
+    from falldata.mcap_export import export_episode_mcap
+
+    out = out or dataset / "mcap" / f"episode_{episode:06d}.mcap"
+    path = _run(export_episode_mcap, dataset, episode, out)
+    typer.echo(f"wrote {path}")
+
+
+@app.command()
+def validate(
+    dataset: Path = typer.Argument(..., help="Dataset directory."),
+    checksums: bool = typer.Option(True, "--checksums/--no-checksums", help="Also verify shard SHA-256 sums."),
+) -> None:
+    """Check a dataset's manifests against schemas/ and its shards against their checksums."""
+    from falldata.dataset.validate import validate_dataset
+
+    _run(validate_dataset, dataset, checksums)
+    typer.echo(f"{dataset}: valid")
+
+
+@app.command()
+def demo(
+    out_dir: Path = typer.Argument(Path("demo_out"), help="Where the demo writes its dataset and files."),
+    episodes: int = typer.Option(32, "--episodes", help="Episodes to generate."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """The pipeline end to end on small defaults: generate, summarise, export one MCAP."""
+    from falldata.generate import generate_dataset
+
+    dataset_dir = out_dir / "dataset"
+    summary = _run(generate_dataset, dataset_dir, episodes=episodes, seed=seed, workers=workers,
+                   progress=sys.stderr.isatty())
+    _print_summary(summary, header="[1/2] generate")
+    typer.echo("[2/2] export-mcap (first falling episode)")
+    _export_first(dataset_dir, 1, falls_first=True)
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    app()

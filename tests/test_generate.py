@@ -1,0 +1,188 @@
+"""The dataset on disk: layout, schemas, determinism, resume, kill-safety, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
+import pytest
+
+from falldata.dataset.reader import open_dataset
+from falldata.dataset.validate import validate_dataset
+from falldata.errors import FalldataError
+from falldata.generate import generate_dataset
+
+EPISODES = 4
+SHARD = 2
+
+
+def _frames(root: Path) -> pl.DataFrame:
+    return pl.read_parquet(sorted((root / "data").rglob("*.parquet"))).sort("index")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """4 episodes, seed 3, one worker, shards of 2."""
+    root = tmp_path_factory.mktemp("gen") / "ref"
+    generate_dataset(root, episodes=EPISODES, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    return root
+
+
+def test_layout_is_lerobot_v3_and_schema_valid(reference):
+    validate_dataset(reference)
+    info = json.loads((reference / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 50
+    assert info["total_episodes"] == EPISODES
+    assert (reference / "data/chunk-000/file-000.parquet").exists()
+    assert (reference / "data/chunk-000/file-001.parquet").exists()
+    assert (reference / "meta/episodes/chunk-000/file-001.parquet").exists()
+    # Plain pyarrow reads the frames without falldata.
+    table = pads.dataset(reference / "data", format="parquet").to_table()
+    assert table.num_rows == info["total_frames"]
+    assert table.schema.field("physics_state").type.value_type == "double"
+    # The global index is contiguous and episodes are consecutive row ranges.
+    frames = _frames(reference)
+    assert frames["index"].to_list() == list(range(info["total_frames"]))
+    episodes = open_dataset(reference).episodes()
+    for row in episodes.iter_rows(named=True):
+        rows = frames.filter(pl.col("episode_index") == row["episode_index"])
+        assert rows["index"].min() == row["dataset_from_index"]
+        assert rows["index"].max() == row["dataset_to_index"] - 1
+        assert rows.height == row["length"]
+        assert rows["frame_index"].to_list() == list(range(row["length"]))
+    stats = json.loads((reference / "meta/stats.json").read_text())
+    q = np.stack(frames["observation.state"].to_numpy())
+    np.testing.assert_allclose(stats["observation.state"]["mean"], q.mean(axis=0), rtol=1e-5, atol=1e-6)
+
+
+def test_episode_metadata_records_factors_and_impact(reference):
+    episodes = open_dataset(reference).episodes()
+    for row in episodes.iter_rows(named=True):
+        factors = json.loads(row["factors_json"])
+        assert [f["name"] for f in factors] == row["factors"]
+        assert 1 <= len(factors) <= 3
+        for f in factors:
+            assert f["params"] and f["planned_onset_s"] >= row["warmup_s"]
+        if row["fell"]:
+            assert row["impact_time_s"] > 0 and row["impact_body"] not in ("left_ankle_roll_link", "right_ankle_roll_link")
+            assert abs(row["impact_time_s"] - row["impact_sim_step"] * 0.005) < 1e-9
+            # The episode stops 0.5 s after impact (to the 20 ms control step).
+            assert row["duration_s"] == pytest.approx(row["impact_time_s"] + 0.5, abs=0.021)
+        assert row["policy_sha256"] and row["robot_sha256"]
+
+
+def test_same_seed_same_data_regardless_of_workers_and_resume(reference, tmp_path):
+    other = tmp_path / "two_workers"
+    generate_dataset(other, episodes=EPISODES, seed=3, workers=2, episodes_per_shard=SHARD, progress=False)
+    assert _frames(other).equals(_frames(reference))
+    # Resume: 2 episodes first, then extend to 4 -> identical to the one-shot run, no duplicates.
+    resumed = tmp_path / "resumed"
+    generate_dataset(resumed, episodes=2, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    summary = generate_dataset(resumed, episodes=EPISODES, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    assert summary.new_episodes == 2
+    assert _frames(resumed).equals(_frames(reference))
+    # Asking again for what exists generates nothing.
+    assert generate_dataset(resumed, episodes=EPISODES, seed=3, workers=1, episodes_per_shard=SHARD,
+                            progress=False).new_episodes == 0
+
+
+def test_other_seed_differs_and_other_config_is_refused(reference, tmp_path):
+    with pytest.raises(FalldataError, match="another config"):
+        generate_dataset(reference, episodes=EPISODES, seed=4, workers=1, episodes_per_shard=SHARD, progress=False)
+    with pytest.raises(FalldataError, match="another config"):
+        generate_dataset(reference, episodes=EPISODES, seed=3, max_factors=1, workers=1,
+                         episodes_per_shard=SHARD, progress=False)
+    other = tmp_path / "seed4"
+    generate_dataset(other, episodes=1, seed=4, workers=1, episodes_per_shard=1, progress=False)
+    ref0 = open_dataset(reference).episode_frames(0, ["observation.state"])["observation.state"]
+    new0 = open_dataset(other).episode_frames(0, ["observation.state"])["observation.state"]
+    assert ref0.shape != new0.shape or not np.array_equal(ref0, new0)
+
+
+def test_falls_target_stops_at_the_smallest_prefix(tmp_path):
+    root = tmp_path / "falls"
+    summary = generate_dataset(root, falls=2, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    assert summary.falls >= 2
+    shards = open_dataset(root).shards
+    falls_before_last = sum(s["falls"] for s in shards[:-1])
+    assert falls_before_last < 2   # the last shard was needed
+
+
+def _wait_for_shards(root: Path, count: int, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if len(json.loads((root / "meta/falldata.json").read_text())["shards"]) >= count:
+                return
+        except (FileNotFoundError, json.JSONDecodeError):
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"no {count} shards after {timeout_s} s")
+
+
+def test_sigkill_leaves_readable_dataset_that_resumes(reference, tmp_path):
+    root = tmp_path / "killed"
+    command = [sys.executable, "-m", "cli.main", "generate", str(root), "--episodes", "40", "--seed", "3",
+               "--workers", "1", "--shard-size", str(SHARD), "--no-progress"]
+    process = subprocess.Popen(command, cwd=Path(__file__).parents[1], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        _wait_for_shards(root, 1, timeout_s=90)
+    finally:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+    # Readable and valid as it stands.
+    validate_dataset(root)
+    written = open_dataset(root).episodes()
+    assert written.height >= SHARD and written.height < 40
+    # Resume to the reference's size: identical data, no duplicates, no temp files.
+    generate_dataset(root, episodes=EPISODES, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    frames = _frames(root).filter(pl.col("episode_index") < EPISODES)
+    assert frames.equals(_frames(reference))
+    assert not list(root.rglob("*.tmp"))
+    ids = open_dataset(root).episodes()["episode_index"].to_list()
+    assert ids == sorted(set(ids))
+
+
+def test_physics_state_is_float64_and_restores(reference):
+    import mujoco
+
+    from falldata.features import PHYSICS_STATE_SPEC
+    from falldata.nominal import NominalPolicy
+    from falldata.robot import build_robot
+
+    robot = build_robot(NominalPolicy().contract)
+    frames = open_dataset(reference).episode_frames(0, ["physics_state", "privileged.root_pos", "observation.state"])
+    data = mujoco.MjData(robot.model)
+    k = len(frames["physics_state"]) // 2
+    mujoco.mj_setState(robot.model, data, frames["physics_state"][k], PHYSICS_STATE_SPEC)
+    np.testing.assert_array_equal(data.qpos[0:3].astype(np.float32), frames["privileged.root_pos"][k])
+    np.testing.assert_array_equal(data.qpos[robot.qpos_adr].astype(np.float32), frames["observation.state"][k])
+
+
+def test_corrupted_shard_is_reported(reference, tmp_path):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(reference, broken)
+    data_file = broken / "data/chunk-000/file-000.parquet"
+    data_file.write_bytes(data_file.read_bytes()[: 1000])
+    with pytest.raises(FalldataError, match="checksum"):
+        validate_dataset(broken)
+    with pytest.raises(FalldataError, match="corrupted shard"):
+        open_dataset(broken).episode_frames(0)
+
+
+def test_parquet_metadata_carries_units(reference):
+    schema = pq.read_schema(reference / "data/chunk-000/file-000.parquet")
+    assert schema.field("peak.contact_force_n").metadata[b"unit"] == b"N"
+    assert schema.field("observation.joint_vel").metadata[b"unit"] == b"rad/s"
