@@ -65,16 +65,25 @@ def generate(
     factor_weights: Optional[Path] = typer.Option(
         None, "--factor-weights", help="TOML/JSON co-occurrence table (default: falldata/factor_weights.toml)."),
     shard_size: int = typer.Option(16, "--shard-size", help="Episodes per Parquet shard."),
+    post_impact_s: float = typer.Option(0.5, "--post-impact-s", help="Seconds recorded after ground impact."),
+    recovery_window_s: float = typer.Option(
+        4.0, "--recovery-window-s", help="Seconds after the last onset without impact that count as recovered."),
+    command_resample_s: float = typer.Option(
+        0.0, "--command-resample-s", help="Draw a new velocity command every this many seconds (0: one per episode)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Simulate perturbed G1 walking episodes and store them as a LeRobot-v3 dataset.
 
-    Each episode walks nominally for 1.0-2.5 s, then 1..K failure factors start (sensor noise
-    2-10x, pelvis push up to 2 m/s forward and 1 m/s lateral, 1 m/s stance-foot slip, 0-15 cm
-    obstacles or terrain, 0-200 ms delay, 0.2-3x PD gains with a 10 cm CoM offset), and runs
-    to 0.5 s after ground impact, or 4 s without impact (recovered).
-    Default: --episodes 32 when neither --episodes nor --falls is given.
+    Each episode walks nominally for 1.0-2.5 s, then 1..K failure factors start and it runs
+    to --post-impact-s after ground impact, or --recovery-window-s without impact (recovered).
+
+    Factors (paper ranges): sensor noise 2-10x training noise; pelvis push U[-2,2] m/s forward,
+    U[-1,1] m/s lateral; 1 m/s stance-foot slip; obstacles or terrain 0-15 cm high;
+    0-200 ms observation-to-action delay; PD gains 0.2-3x with a 0.1 m torso CoM offset.
+
+    Without --episodes or --falls, 32 episodes are generated.
     """
+    from falldata.config import EpisodeConfig
     from falldata.generate import generate_dataset
 
     if episodes is None and falls is None:
@@ -85,6 +94,8 @@ def generate(
         generate_dataset, out_dir, episodes=episodes, falls=falls, max_factors=factors, seed=seed,
         workers=workers, policy=policy, robot_xml=robot_xml, factor_weights=factor_weights,
         episodes_per_shard=shard_size, progress=progress and sys.stderr.isatty(),
+        episode_config=EpisodeConfig(post_impact_s=post_impact_s, recovery_window_s=recovery_window_s,
+                                     command_resample_s=command_resample_s),
     )
     _print_summary(summary)
     if mcap:

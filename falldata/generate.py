@@ -13,14 +13,14 @@ import os
 import queue as queue_module
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 
 from falldata import SCHEMA_VERSION, __version__
-from falldata.config import GenerateConfig
+from falldata.config import EpisodeConfig, GenerateConfig
 from falldata.dataset.layout import (
     CHUNK_SIZE, CODEBASE_VERSION, DATA_PATH, INFO_PATH, MANIFEST_PATH, STATS_PATH, TASKS_PATH,
     atomic_write_bytes, atomic_write_json, read_json, remove_temp_files, shard_paths,
@@ -272,7 +272,7 @@ def generate_dataset(
     factor_weights: Path | None = None,
     episodes_per_shard: int = 16,
     progress: bool = True,
-    config_overrides: dict | None = None,
+    episode_config: EpisodeConfig = EpisodeConfig(),
 ) -> GenerateSummary:
     """Generate (or resume) a dataset until `episodes` episodes or `falls` falls exist."""
     if (episodes is None) == (falls is None):
@@ -284,6 +284,8 @@ def generate_dataset(
         raise FalldataError(f"--factors must be in 1..3, got {max_factors}")
     if episodes_per_shard < 1:
         raise FalldataError("--shard-size must be positive")
+    if episode_config.post_impact_s < 0 or episode_config.recovery_window_s <= 0 or episode_config.command_resample_s < 0:
+        raise FalldataError("--post-impact-s and --command-resample-s must be >= 0, --recovery-window-s > 0")
     workers = workers or os.cpu_count() or 1
     if workers < 1:
         raise FalldataError("--workers must be positive")
@@ -296,9 +298,8 @@ def generate_dataset(
     config = GenerateConfig(
         seed=seed, max_factors=max_factors, policy=policy, policy_sha256=pol.contract.sha256,
         robot_sha256=robot.model_sha256, factor_table=table.to_json(), episodes_per_shard=episodes_per_shard,
+        episode=episode_config,
     )
-    if config_overrides:
-        config = replace(config, **config_overrides)
     config_hash = config.config_hash()
     features = frame_features(robot)
 
