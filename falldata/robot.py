@@ -27,12 +27,13 @@ SIM_DT_S = 0.005            # 200 Hz physics and PD
 SUBSTEPS = 4                # per 50 Hz control step
 FOOT_BODIES = ("left_ankle_roll_link", "right_ankle_roll_link")
 ROOT_BODY = "pelvis"
-#: Protected parts (paper: head and hands), keyed by collision mesh name: the head is a
-#: geom on torso_link, the hands are geoms on the wrist yaw links.
-PROTECTED_MESHES = {
-    "head": ("head_link",),
-    "left_hand": ("left_wrist_yaw_link", "left_rubber_hand"),
-    "right_hand": ("right_wrist_yaw_link", "right_rubber_hand"),
+#: Protected parts (paper: head and hands), keyed by collision geom: the head is a geom on
+#: torso_link, the hands are geoms on the wrist yaw links. Each entry lists mesh names (full
+#: Menagerie model) and geom names (capsule model, scene_mjx.xml).
+PROTECTED_GEOMS = {
+    "head": ("head_link", "head_collision"),
+    "left_hand": ("left_wrist_yaw_link", "left_rubber_hand", "left_hand_collision"),
+    "right_hand": ("right_wrist_yaw_link", "right_rubber_hand", "right_hand_collision"),
 }
 N_OBSTACLE_SLOTS = 6
 HFIELD_ROWS = 48
@@ -182,13 +183,15 @@ def build_robot(policy: PolicyContract, xml_path: Path | None = None) -> RobotMo
     robot_bodies = [b.name for b in spec.bodies if b.name != "world" and b.name]
     if ROOT_BODY not in robot_bodies or any(f not in robot_bodies for f in FOOT_BODIES):
         raise FalldataError(f"robot model {xml_path} lacks {ROOT_BODY!r} or the foot bodies {FOOT_BODIES}")
-    mesh_to_geom = {}
+    collision_geoms = {}
     for g in spec.geoms:
-        if (g.contype or g.conaffinity) and g.meshname:
-            mesh_to_geom.setdefault(g.meshname, g.name)
+        if g.contype or g.conaffinity or g.classname.name == "collision":
+            for key in (g.meshname, g.name):
+                if key:
+                    collision_geoms.setdefault(key, g.name)
     protected = {
-        part: [mesh_to_geom[m] for m in meshes if m in mesh_to_geom]
-        for part, meshes in PROTECTED_MESHES.items()
+        part: sorted({collision_geoms[k] for k in keys if k in collision_geoms})
+        for part, keys in PROTECTED_GEOMS.items()
     }
     protected = {part: geoms for part, geoms in protected.items() if geoms}
     _add_trip_slots(spec)
@@ -230,9 +233,10 @@ def build_robot(policy: PolicyContract, xml_path: Path | None = None) -> RobotMo
         hfield_geom_id=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "trip_terrain"),
         hfield_id=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_HFIELD, "trip_terrain"),
         body_contact_adr=np.stack([sensor_adr(f"contact_{n}", 4) for n in robot_bodies]),
-        protected_contact_adr=np.stack(
-            [sensor_adr(f"protected_{part}_{g}", 4) for part in protected_names for g in protected[part]]
-        ),
+        protected_contact_adr=np.array(
+            [sensor_adr(f"protected_{part}_{g}", 4) for part in protected_names for g in protected[part]],
+            dtype=np.int64,
+        ).reshape(-1, 4),
         protected_contact_part=np.array(
             [k for k, part in enumerate(protected_names) for _ in protected[part]], dtype=np.int64
         ),
