@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml Makefile
 	$(PIP) install -q torch==2.13.0
 	# holosoma ships the pretrained ONNX walking policies; its heavy runtime deps are not needed.
 	$(PIP) install -q --no-deps holosoma-inference==0.1.3
-	$(PIP) install -q -e '.[test]'
+	$(PIP) install -q -e '.[test,ray]'
 	touch $(STAMP)
 
 demo: install

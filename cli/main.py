@@ -53,7 +53,8 @@ def _print_summary(summary, header: str = "dataset") -> None:
 
 @app.command()
 def generate(
-    out_dir: Path = typer.Argument(..., help="Dataset directory (created, or resumed if it holds the same config)."),
+    out_dir: str = typer.Argument(
+        ..., help="Dataset directory or pyarrow filesystem URI (created, or resumed if it holds the same config)."),
     episodes: Optional[int] = typer.Option(None, "--episodes", help="Stop at this many episodes (falls + recoveries)."),
     falls: Optional[int] = typer.Option(None, "--falls", help="Stop once this many episodes fell."),
     factors: int = typer.Option(3, "--factors", help="Most failure factors combined in one trajectory, 1..3."),
@@ -70,6 +71,8 @@ def generate(
         4.0, "--recovery-window-s", help="Seconds after the last onset without impact that count as recovered."),
     command_resample_s: float = typer.Option(
         0.0, "--command-resample-s", help="Draw a new velocity command every this many seconds (0: one per episode)."),
+    executor: str = typer.Option("process", "--executor", help="process (local workers) or ray (one task per shard)."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: start a local Ray)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Simulate perturbed G1 walking episodes and store them as a LeRobot-v3 dataset.
@@ -96,10 +99,13 @@ def generate(
         episodes_per_shard=shard_size, progress=progress and sys.stderr.isatty(),
         episode_config=EpisodeConfig(post_impact_s=post_impact_s, recovery_window_s=recovery_window_s,
                                      command_resample_s=command_resample_s),
+        executor=executor, ray_address=address,
     )
     _print_summary(summary)
     if mcap:
-        _export_first(out_dir, mcap)
+        if "://" in out_dir:
+            _fail("--mcap needs a local dataset directory; run export-mcap on a local copy")
+        _export_first(Path(out_dir), mcap)
 
 
 def _export_first(dataset_dir: Path, count: int, falls_first: bool = False) -> list[Path]:

@@ -41,12 +41,13 @@ def shard_location(shard_index: int) -> dict[str, int]:
     return {"chunk_index": shard_index // CHUNK_SIZE, "file_index": shard_index % CHUNK_SIZE}
 
 
-def shard_paths(root: Path, shard_index: int) -> dict[str, Path]:
+def shard_files(shard_index: int) -> dict[str, str]:
+    """Paths of shard k's files, relative to the dataset root."""
     loc = shard_location(shard_index)
     return {
-        "data": root / DATA_PATH.format(**loc),
-        "episodes": root / EPISODES_PATH.format(**loc),
-        "stats": root / STATS_PART_PATH.format(**loc),
+        "data": DATA_PATH.format(**loc),
+        "episodes": EPISODES_PATH.format(**loc),
+        "stats": STATS_PART_PATH.format(**loc),
     }
 
 

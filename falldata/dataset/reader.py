@@ -6,6 +6,7 @@ validation and one-line errors.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -13,26 +14,29 @@ from typing import Sequence
 import numpy as np
 import polars as pl
 import pyarrow as pa
+import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
-from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH, read_json
+from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH
+from falldata.dataset.storage import Storage
 from falldata.errors import FalldataError
 
 
 @dataclass
 class Dataset:
-    root: Path
+    root: Path | str
     info: dict
     manifest: dict
+    storage: Storage
 
     @property
     def shards(self) -> list[dict]:
         return self.manifest["shards"]
 
     def _read(self, relative: str, columns: Sequence[str] | None = None, filters=None) -> pa.Table:
-        path = self.root / relative
         try:
-            return pq.read_table(path, columns=list(columns) if columns else None, filters=filters)
+            return pq.read_table(self.storage.path(relative), columns=list(columns) if columns else None,
+                                 filters=filters, filesystem=self.storage.fs)
         except FileNotFoundError:
             raise FalldataError(f"dataset {self.root}: missing shard file {relative}") from None
         except (pa.ArrowInvalid, OSError) as exc:
@@ -65,10 +69,13 @@ class Dataset:
 
     def frames(self, columns: Sequence[str] | None = None) -> pl.LazyFrame:
         """All frames, lazily (polars scan over the data shards)."""
-        files = [str(self.root / s["data_file"]) for s in self.shards]
+        files = [self.storage.path(s["data_file"]) for s in self.shards]
         if not files:
             raise FalldataError(f"dataset {self.root} has no episodes yet")
-        frame = pl.scan_parquet(files)
+        if self.storage.local:
+            frame = pl.scan_parquet(files)
+        else:
+            frame = pl.from_arrow(pads.dataset(files, filesystem=self.storage.fs, format="parquet").to_table()).lazy()
         return frame.select(list(columns)) if columns else frame
 
 
@@ -84,12 +91,22 @@ def table_to_numpy(table: pa.Table) -> dict[str, np.ndarray]:
     return out
 
 
-def open_dataset(root: Path) -> Dataset:
-    root = Path(root)
-    if not root.is_dir():
+def _read_json(storage: Storage, relative: str) -> dict:
+    if not storage.exists(relative):
+        raise FalldataError(f"{storage.display}/{relative} not found: not a falldata dataset?")
+    try:
+        return json.loads(storage.read_bytes(relative))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise FalldataError(f"{storage.display}/{relative} is corrupted ({exc})") from None
+
+
+def open_dataset(root: str | Path, filesystem=None) -> Dataset:
+    """Open a dataset: a local folder, a URI pyarrow understands, or a path in `filesystem`."""
+    storage = Storage(root, filesystem)
+    if storage.local and not Path(storage.root).is_dir():
         raise FalldataError(f"dataset not found: {root}")
-    info = read_json(root / INFO_PATH)
-    manifest = read_json(root / MANIFEST_PATH)
+    info = _read_json(storage, INFO_PATH)
+    manifest = _read_json(storage, MANIFEST_PATH)
     if "schema_version" not in manifest or "shards" not in manifest:
-        raise FalldataError(f"{root / MANIFEST_PATH} is not a falldata manifest")
-    return Dataset(root=root, info=info, manifest=manifest)
+        raise FalldataError(f"{storage.display}/{MANIFEST_PATH} is not a falldata manifest")
+    return Dataset(root=Path(root) if storage.local else str(root), info=info, manifest=manifest, storage=storage)

@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -17,7 +16,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from falldata import __version__
-from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, shard_location, shard_paths
+from falldata.dataset.layout import shard_files, shard_location
+from falldata.dataset.storage import Storage
 from falldata.factors import FACTOR_NAMES
 from falldata.features import INDEX_FEATURES, Feature
 from falldata.simulator import EpisodeResult
@@ -163,18 +163,18 @@ def _parquet_bytes(table: pa.Table) -> bytes:
     return sink.getvalue()
 
 
-def write_shard(root: Path, shard_index: int, results, features, first_index, policy_sha256, robot_sha256) -> dict:
+def write_shard(storage: Storage, shard_index: int, results, features, first_index, policy_sha256, robot_sha256) -> dict:
     """Write shard `shard_index`; returns its manifest entry."""
-    paths = shard_paths(root, shard_index)
+    files = shard_files(shard_index)
     data_bytes = _parquet_bytes(frame_table(results, features, first_index))
     episodes_bytes = _parquet_bytes(episode_table(results, shard_index, first_index, policy_sha256, robot_sha256))
-    atomic_write_bytes(paths["data"], data_bytes)
-    atomic_write_json(paths["stats"], partial_stats(results, features))
-    atomic_write_bytes(paths["episodes"], episodes_bytes)       # last: marks the shard complete
+    storage.write_atomic(files["data"], data_bytes)
+    storage.write_atomic(files["stats"], json.dumps(partial_stats(results, features)).encode())
+    storage.write_atomic(files["episodes"], episodes_bytes)       # last: marks the shard complete
     return {
         "shard_index": shard_index,
-        "data_file": str(paths["data"].relative_to(root)),
-        "episodes_file": str(paths["episodes"].relative_to(root)),
+        "data_file": files["data"],
+        "episodes_file": files["episodes"],
         "episodes": len(results),
         "frames": int(sum(r.length for r in results)),
         "falls": int(sum(r.fell for r in results)),

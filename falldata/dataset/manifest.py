@@ -1,0 +1,104 @@
+"""The dataset's JSON manifests: meta/info.json (LeRobot v3), meta/falldata.json, meta/stats.json."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from falldata import SCHEMA_VERSION, __version__
+from falldata.config import GenerateConfig
+from falldata.dataset.layout import CHUNK_SIZE, CODEBASE_VERSION, DATA_PATH, shard_files
+from falldata.dataset.storage import Storage
+from falldata.dataset.writer import TASK
+from falldata.factors import FACTOR_NAMES
+from falldata.features import INDEX_FEATURES, Feature
+from falldata.nominal import CONTROL_DT_S, PolicyContract
+from falldata.robot import SIM_DT_S, SUBSTEPS, RobotModel
+
+FPS = int(round(1.0 / CONTROL_DT_S))
+
+
+def totals(shards: list[dict]) -> dict[str, int]:
+    return {key: sum(s[key] for s in shards) for key in ("episodes", "frames", "falls", "invalid")}
+
+
+def info_json(features: dict[str, Feature], shards: list[dict]) -> dict:
+    count = totals(shards)
+    feats = {name: {"dtype": f.dtype, "shape": list(f.shape), "names": None} for name, f in INDEX_FEATURES.items()}
+    for name, f in features.items():
+        feats[name] = {"dtype": f.dtype, "shape": list(f.shape), "names": list(f.names) if f.names else None,
+                       "unit": f.unit, "description": f.description}
+    return {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": "unitree_g1_29dof",
+        "total_episodes": count["episodes"],
+        "total_frames": count["frames"],
+        "total_tasks": 1,
+        "chunks_size": CHUNK_SIZE,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 500,
+        "fps": FPS,
+        "splits": {"train": f"0:{count['episodes']}"},
+        "data_path": DATA_PATH,
+        "video_path": None,
+        "features": feats,
+    }
+
+
+def falldata_json(config: GenerateConfig, policy: PolicyContract, robot: RobotModel, shards, features) -> dict:
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "falldata_version": __version__,
+        "config_hash": config.config_hash(),
+        "config": config.to_json(),
+        "policy": {
+            "name": config.policy, "sha256": policy.sha256,
+            "dof_names": list(policy.dof_names), "kp": policy.kp.tolist(), "kd": policy.kd.tolist(),
+            "default_joint_pos": policy.default_joint_pos.tolist(), "action_scale": policy.action_scale,
+            "command_ranges": {k: list(v) for k, v in policy.command_ranges.items()},
+        },
+        "robot": {
+            "xml": str(robot.xml_path), "sha256": robot.model_sha256,
+            "joint_names": list(robot.joint_names), "body_names": list(robot.body_names),
+            "protected_parts": {p: [robot.geom_names[g] for g in ids] for p, ids in robot.protected_geom_ids.items()},
+            "torque_limit_nm": robot.torque_limit.tolist(), "joint_range_rad": robot.joint_range.tolist(),
+            "body_mass_kg": robot.body_mass.tolist(),
+        },
+        "sim": {"sim_dt_s": SIM_DT_S, "substeps": SUBSTEPS, "control_dt_s": CONTROL_DT_S, "fps": FPS},
+        "factor_names": list(FACTOR_NAMES),
+        "units": {name: f.unit for name, f in features.items()},
+        "totals": totals(shards),
+        "shards": shards,
+    }
+
+
+def aggregate_stats(storage: Storage, shards: list[dict]) -> dict:
+    """meta/stats.json from the shards' partial sums (LeRobot's mean/std/min/max/count)."""
+    acc: dict[str, dict] = {}
+    for entry in shards:
+        part = json.loads(storage.read_bytes(shard_files(entry["shard_index"])["stats"]))
+        for name, s in part.items():
+            t = acc.setdefault(name, {"count": 0, "sum": 0.0, "sumsq": 0.0, "min": np.inf, "max": -np.inf})
+            t["count"] += s["count"]
+            t["sum"] = t["sum"] + np.asarray(s["sum"])
+            t["sumsq"] = t["sumsq"] + np.asarray(s["sumsq"])
+            t["min"] = np.minimum(t["min"], s["min"])
+            t["max"] = np.maximum(t["max"], s["max"])
+    stats = {}
+    for name, t in acc.items():
+        count = max(t["count"], 1)
+        mean = t["sum"] / count
+        std = np.sqrt(np.maximum(t["sumsq"] / count - mean**2, 0.0))
+        stats[name] = {"mean": mean.tolist(), "std": std.tolist(), "min": np.asarray(t["min"]).tolist(),
+                       "max": np.asarray(t["max"]).tolist(), "count": [t["count"]]}
+    return stats
+
+
+def tasks_parquet() -> bytes:
+    sink = io.BytesIO()
+    pq.write_table(pa.table({"task_index": pa.array([0], pa.int64()), "task": [TASK]}), sink)
+    return sink.getvalue()
