@@ -109,18 +109,15 @@ def generate(
 
 
 def _export_first(dataset_dir: Path, count: int, falls_first: bool = False) -> list[Path]:
-    """Export the first `count` episodes (falling ones first if `falls_first`)."""
+    """Export the first `count` episodes (falling ones first if `falls_first`) to DATASET/mcap/."""
     from falldata.dataset.reader import open_dataset
-    from falldata.mcap_export import export_episode_mcap
+    from falldata.mcap_export import export_episodes_mcap
 
     episodes = _run(open_dataset, dataset_dir).episodes()
     if falls_first:
         episodes = episodes.sort(["fell", "episode_index"], descending=[True, False])
-    ids = episodes["episode_index"].to_list()[:count]
-    paths = []
-    for episode_index in ids:
-        path = dataset_dir / "mcap" / f"episode_{episode_index:06d}.mcap"
-        paths.append(_run(export_episode_mcap, dataset_dir, episode_index, path))
+    paths = _run(export_episodes_mcap, dataset_dir, episodes["episode_index"].to_list()[:count])
+    for path in paths:
         typer.echo(f"  wrote {path}")
     return paths
 
