@@ -125,7 +125,7 @@ def _add_trip_slots(spec: mujoco.MjSpec) -> None:
     for k in range(N_OBSTACLE_SLOTS):
         world.add_geom(
             name=f"trip_box_{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.5, 0.5, 0.5],
-            pos=[0, 0, DISABLED_Z_M], contype=0, conaffinity=0, rgba=[0.8, 0.5, 0.2, 1],
+            pos=[0, 0, DISABLED_Z_M], contype=1, conaffinity=1, rgba=[0.8, 0.5, 0.2, 1],
         )
     spec.add_hfield(
         name="trip_terrain", nrow=HFIELD_ROWS, ncol=HFIELD_ROWS,
@@ -134,8 +134,25 @@ def _add_trip_slots(spec: mujoco.MjSpec) -> None:
     )
     world.add_geom(
         name="trip_terrain", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="trip_terrain",
-        pos=[0, 0, DISABLED_Z_M], contype=0, conaffinity=0, rgba=[0.5, 0.6, 0.4, 1],
+        pos=[0, 0, DISABLED_Z_M], contype=1, conaffinity=1, rgba=[0.5, 0.6, 0.4, 1],
     )
+
+
+def _disable_trip_slots(model: mujoco.MjModel, slot_ids: list[int]) -> None:
+    """Turn the compiled trip slots into movable, disabled geoms.
+
+    MuJoCo treats world-body geoms as static: only geoms compiled as colliding enter the
+    world body's collision BVH, their BVH boxes are fixed at compile time, and a geom
+    compiled at identity orientation keeps the world's orientation whatever geom_quat says
+    (geom_sameframe). The slots are therefore compiled colliding, then disabled here; their
+    frame is recomputed from geom_pos/geom_quat, and the world BVH boxes are unbounded so
+    that moved slots are never culled.
+    """
+    model.geom_contype[slot_ids] = 0
+    model.geom_conaffinity[slot_ids] = 0
+    model.geom_sameframe[slot_ids] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE
+    start, count = model.body_bvhadr[0], model.body_bvhnum[0]
+    model.bvh_aabb[start:start + count] = [0.0, 0.0, 0.0, 1e10, 1e10, 1e10]
 
 
 def _add_sensors(spec: mujoco.MjSpec, body_names, protected_geoms, joint_names) -> None:
@@ -200,6 +217,10 @@ def build_robot(policy: PolicyContract, xml_path: Path | None = None) -> RobotMo
         model = spec.compile()
     except Exception as exc:
         raise FalldataError(f"robot model {xml_path} does not compile: {str(exc).splitlines()[0]}") from None
+
+    _disable_trip_slots(model, [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"trip_box_{k}")
+                                for k in range(N_OBSTACLE_SLOTS)]
+                        + [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "trip_terrain")])
 
     def sensor_adr(name: str, width: int) -> np.ndarray:
         sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)

@@ -30,6 +30,8 @@ class CooccurrenceTable:
     def draw(self, rng: np.random.Generator, max_factors: int) -> list[str]:
         counts = [n for n in sorted(self.count_weights) if n <= max_factors]
         p = np.array([self.count_weights[n] for n in counts])
+        if not p.sum() > 0:
+            raise FalldataError(f"factor weights: no factor count in 1..{max_factors} has a positive weight")
         n = counts[int(rng.choice(len(counts), p=p / p.sum()))]
         chosen: list[str] = []
         for _ in range(n):
@@ -38,6 +40,8 @@ class CooccurrenceTable:
                 self.factor_weights[f] * np.prod([self.pair_affinity.get(frozenset((f, c)), 1.0) for c in chosen])
                 for f in candidates
             ])
+            if not weights.sum() > 0:
+                raise FalldataError(f"factor weights: cannot draw {n} distinct factors with positive weight")
             chosen.append(candidates[int(rng.choice(len(candidates), p=weights / weights.sum()))])
         return sorted(chosen, key=FACTOR_NAMES.index)
 
@@ -50,17 +54,20 @@ def _parse(raw: dict, source: str) -> CooccurrenceTable:
         for key, value in raw.get("pair_affinity", {}).items():
             a, b = key.split("+")
             pairs[frozenset((a.strip(), b.strip()))] = float(value)
-    except (KeyError, ValueError, AttributeError) as exc:
+    except (KeyError, ValueError, AttributeError, TypeError) as exc:
         raise FalldataError(f"factor weights {source}: malformed ({exc!r})") from None
     unknown = (set(factors) | {f for pair in pairs for f in pair}) - set(FACTOR_NAMES)
     if unknown:
         raise FalldataError(f"factor weights {source}: unknown factors {sorted(unknown)}; known: {list(FACTOR_NAMES)}")
     if set(factors) != set(FACTOR_NAMES):
         raise FalldataError(f"factor weights {source}: factor_weights must list all of {list(FACTOR_NAMES)}")
-    if any(v < 0 for v in [*counts.values(), *factors.values(), *pairs.values()]) or not set(counts) <= {1, 2, 3}:
-        raise FalldataError(f"factor weights {source}: weights must be >= 0 and counts in 1..3")
+    if any(not v >= 0 or v == float("inf") for v in [*counts.values(), *factors.values(), *pairs.values()]) \
+            or not set(counts) <= {1, 2, 3}:
+        raise FalldataError(f"factor weights {source}: weights must be finite, >= 0 and counts in 1..3")
     if sum(factors.values()) <= 0 or sum(counts.values()) <= 0:
         raise FalldataError(f"factor weights {source}: all weights are zero")
+    if max(n for n, w in counts.items() if w > 0) > sum(w > 0 for w in factors.values()):
+        raise FalldataError(f"factor weights {source}: a count with positive weight exceeds the number of weighted factors")
     return CooccurrenceTable(counts, factors, pairs)
 
 

@@ -1,0 +1,79 @@
+"""Shared fixtures: the real nominal policy and instrumented G1 model, built once per session.
+
+Nothing here is mocked: every test runs MuJoCo on the compiled Menagerie G1 with the
+policy's PD actuators, sensors and trip slots (falldata.robot.build_robot).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import numpy as np
+import pytest
+
+from falldata.factors.base import EnvContext
+from falldata.nominal import NominalPolicy
+from falldata.robot import RobotModel, build_robot
+from falldata.simulator import reset_pose
+
+
+@pytest.fixture(scope="session")
+def policy() -> NominalPolicy:
+    return NominalPolicy()
+
+
+@pytest.fixture(scope="session")
+def robot(policy) -> RobotModel:
+    return build_robot(policy.contract)
+
+
+@pytest.fixture(scope="session")
+def default_q(policy) -> np.ndarray:
+    return policy.contract.default_joint_pos.copy()
+
+
+def fresh_copy(robot: RobotModel) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """An editable copy of the pristine model, with its own data (factors edit the model)."""
+    model = copy.deepcopy(robot.model)
+    return model, mujoco.MjData(model)
+
+
+def standing(robot: RobotModel, default_q: np.ndarray, yaw_rad: float = 0.0, height_m: float = 0.78,
+             settle_steps: int = 0) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """Default pose at `height_m`/`yaw_rad`; optionally `settle_steps` sim steps of PD holding it.
+
+    PD alone does not balance the robot for long (it tips over after ~1.5 s), so keep
+    settle_steps short (60 steps = 0.3 s gives both feet flat on the ground).
+    """
+    model, data = fresh_copy(robot)
+    reset_pose(robot, model, data, default_q, height_m, yaw_rad)
+    for _ in range(settle_steps):
+        mujoco.mj_step(model, data)
+    mujoco.mj_forward(model, data)
+    return model, data
+
+
+def context(robot: RobotModel, model, data, command=(0.0, 0.0, 0.0), seed: int = 0) -> EnvContext:
+    return EnvContext(robot, model, data, np.random.default_rng(seed), np.asarray(command, dtype=np.float64))
+
+
+def body_velocity_world(model, data, body_id: int) -> np.ndarray:
+    """[angular(3), linear(3)] velocity of the body frame origin, world frame (needs mj_forward)."""
+    out = np.zeros(6)
+    mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_XBODY, body_id, out, 0)
+    return out
+
+
+@pytest.fixture
+def helpers():
+    """The module-level helpers, as a fixture so test files need no import path tricks."""
+    class H:
+        pass
+
+    h = H()
+    h.fresh_copy = fresh_copy
+    h.standing = standing
+    h.context = context
+    h.body_velocity_world = body_velocity_world
+    return h
