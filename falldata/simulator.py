@@ -104,6 +104,7 @@ class _Env:
         for name, value in self.pristine.items():
             getattr(self.model, name)[:] = value
         self.spec = spec
+        self.buffers["factor_active"][:] = False   # only this episode's factors set flags
         _, self.rng = episode_rngs(spec.seed, spec.episode_index)
         reset_pose(self.robot, self.model, self.data, default_joint_pos,
                    self.config.episode.initial_height_m, spec.initial_yaw_rad)
