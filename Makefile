@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench clean
+.PHONY: install system-deps demo test bench clean
 
 install: $(STAMP)
 
@@ -23,7 +23,17 @@ $(STAMP): pyproject.toml Makefile
 demo: install
 	$(VENV)/bin/falldata demo
 
-test: install
+# Headless Chromium renders the HTML report in tests/test_report.py. Installed only when it
+# is missing and apt-get exists; where that fails (no root, no network) `make test` still
+# runs and that one check skips.
+system-deps:
+	@if command -v chromium >/dev/null 2>&1; then :; \
+	elif ! command -v apt-get >/dev/null 2>&1; then \
+	  echo "note: chromium missing and no apt-get: the report rendering test will skip"; \
+	else (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) \
+	  || echo "warning: installing chromium failed: the report rendering test will skip"; fi
+
+test: install system-deps
 	$(PY) -m pytest
 
 bench: install
