@@ -149,6 +149,19 @@ def validate(
 
 
 @app.command()
+def report(
+    dataset: Path = typer.Argument(..., help="Dataset directory."),
+    predictor: Optional[Path] = typer.Option(None, "--predictor", help="Predictor run directory (adds FAR/lead-time plots)."),
+    out: Path = typer.Option(Path("report.html"), "--out", help="Self-contained HTML file to write."),
+) -> None:
+    """One self-contained HTML report: counts, fall rate per factor, impact times/bodies, fall directions."""
+    from falldata.report import build_report
+
+    path = _run(build_report, dataset, out, predictor)
+    typer.echo(f"wrote {path}")
+
+
+@app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("demo_out"), help="Where the demo writes its dataset and files."),
     episodes: int = typer.Option(32, "--episodes", help="Episodes to generate."),
