@@ -98,7 +98,25 @@ def aggregate_stats(storage: Storage, shards: list[dict]) -> dict:
     return stats
 
 
+#: pandas metadata marking `task` as the table's index, as LeRobot writes it
+#: (`pd.DataFrame({"task_index": ...}, index=tasks).to_parquet`); LeRobot looks a frame's task
+#: string up as `tasks.iloc[task_index].name`. Plain Parquet readers still see two columns.
+_TASKS_PANDAS_METADATA = {
+    "index_columns": ["task"],
+    "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+                        "metadata": {"encoding": "UTF-8"}}],
+    "columns": [
+        {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
+        {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
+    ],
+    "attributes": {},
+    "creator": {"library": "pyarrow", "version": pa.__version__},
+}
+
+
 def tasks_parquet() -> bytes:
+    table = pa.table({"task_index": pa.array([0], pa.int64()), "task": pa.array([TASK], pa.string())})
+    table = table.replace_schema_metadata({"pandas": json.dumps(_TASKS_PANDAS_METADATA)})
     sink = io.BytesIO()
-    pq.write_table(pa.table({"task_index": pa.array([0], pa.int64()), "task": [TASK]}), sink)
+    pq.write_table(table, sink)
     return sink.getvalue()

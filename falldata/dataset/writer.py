@@ -28,7 +28,8 @@ PARQUET_OPTIONS = {"compression": "zstd", "compression_level": 3}
 
 def _arrow_type(feature: Feature) -> pa.DataType:
     scalar = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}[feature.dtype]
-    return scalar if feature.shape in ((), (1,)) and feature.names is None else pa.list_(scalar, int(np.prod(feature.shape)))
+    # LeRobot (datasets.Value) reads a feature of shape [1] as a plain column, not a 1-list.
+    return scalar if feature.shape in ((), (1,)) else pa.list_(scalar, int(np.prod(feature.shape)))
 
 
 def frame_schema(features: dict[str, Feature]) -> pa.Schema:
