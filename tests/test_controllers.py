@@ -1,0 +1,269 @@
+"""Protective-episode controllers on the real G1 (Menagerie model, holosoma policy), and the
+damage they lead to from falling states of a freshly generated dataset."""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import numpy as np
+import pytest
+
+from falldata.controllers import (
+    BASELINES, DAMPING_KD_NMS_PER_RAD, DAMPING_KP_NM_PER_RAD, PROTECTIVE_HISTORY, PROTECTIVE_OBS_DIM,
+    DampingController, DefaultPoseController, NominalController, OnnxController, actuator_ids,
+    apply_pd_command, default_joint_pos, default_pose, make_baseline, rollout_protective_episode,
+)
+from falldata.damage import DamageAccumulator, DamageLayout, format_table, summarise
+from falldata.dataset.reader import open_dataset
+from falldata.errors import FalldataError
+from falldata.features import PHYSICS_STATE_SPEC
+from falldata.generate import generate_dataset
+from falldata.nominal import CONTROL_DT_S, NominalPolicy
+from falldata.robot import SUBSTEPS, build_robot
+from falldata.simulator import reset_pose
+
+SWITCH_BEFORE_IMPACT_S = 0.3
+
+
+@pytest.fixture(scope="module")
+def g1_policy() -> NominalPolicy:
+    return NominalPolicy()
+
+
+@pytest.fixture(scope="module")
+def g1(g1_policy):
+    return build_robot(g1_policy.contract)
+
+
+def _env(robot, height_m: float = 0.78, gravity: bool = True):
+    model = copy.deepcopy(robot.model)
+    if not gravity:
+        model.opt.gravity[:] = 0.0
+    data = mujoco.MjData(model)
+    reset_pose(robot, model, data, default_joint_pos(robot), height_m, 0.0)
+    return model, data
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("falls") / "ds"
+    generate_dataset(root, episodes=8, workers=2, progress=False)
+    return open_dataset(root)
+
+
+@pytest.fixture(scope="module")
+def falling_states(dataset):
+    """(episode, physics state, policy inputs so far) 0.3 s before each fall's impact."""
+    states = []
+    for row in dataset.episodes().rows(named=True):
+        if not row["fell"]:
+            continue
+        frames = dataset.episode_frames(row["episode_index"], ["physics_state", "observation.policy_input"])
+        k = max(0, int(round((row["impact_time_s"] - SWITCH_BEFORE_IMPACT_S) / CONTROL_DT_S)))
+        states.append((row["episode_index"], frames["physics_state"][k], frames["observation.policy_input"][: k + 1]))
+    assert len(states) >= 2, "the 8-episode dataset should contain falls"
+    return states
+
+
+def _restore(robot, state):
+    model = copy.deepcopy(robot.model)
+    data = mujoco.MjData(model)
+    mujoco.mj_setState(model, data, state, PHYSICS_STATE_SPEC)
+    return model, data
+
+
+# -- damping -------------------------------------------------------------------------------------
+def test_damping_torque_is_minus_kd_times_joint_velocity(g1):
+    model, data = _env(g1, height_m=2.0, gravity=False)
+    rng = np.random.default_rng(0)
+    data.qvel[g1.dof_adr] = rng.uniform(-2.0, 2.0, g1.n_joints)
+    controller = DampingController()
+    controller.reset(model, data, g1)
+    q0 = data.qpos[g1.qpos_adr].copy()
+    apply_pd_command(model, data, actuator_ids(g1, model), controller.targets_and_gains(model, data, g1))
+    dq = data.qvel[g1.dof_adr].copy()
+    mujoco.mj_step(model, data)
+    expected = DAMPING_KP_NM_PER_RAD * (q0 - q0) - DAMPING_KD_NMS_PER_RAD * dq
+    np.testing.assert_allclose(data.qfrc_actuator[g1.dof_adr], np.clip(expected, -g1.torque_limit, g1.torque_limit),
+                               rtol=1e-9, atol=1e-9)
+
+
+def test_damping_makes_joint_velocities_decay_in_the_air(g1):
+    model, data = _env(g1, height_m=2.0, gravity=False)
+    # Speeds inside each damper's linear band (kd*|dq| below the joint's torque limit).
+    band = g1.torque_limit / DAMPING_KD_NMS_PER_RAD
+    data.qvel[g1.dof_adr] = np.random.default_rng(1).uniform(-1.0, 1.0, g1.n_joints) * np.minimum(band, 2.0) * 0.9
+    start = np.abs(data.qvel[g1.dof_adr]).max()
+    gains = model.actuator_gainprm.copy(), model.actuator_biasprm.copy()
+    metrics = rollout_protective_episode(g1, model, data, DampingController())
+    assert np.abs(data.qvel[g1.dof_adr]).max() < 0.05 * start
+    assert metrics.max_contact_force_n == 0.0 and metrics.n_sim_steps == 40 * SUBSTEPS
+    # The rollout leaves the env's model with the gains it found.
+    np.testing.assert_array_equal(model.actuator_gainprm, gains[0])
+    np.testing.assert_array_equal(model.actuator_biasprm, gains[1])
+
+
+def test_saturated_wrist_dampers_chatter_but_stay_bounded(g1):
+    # Known artifact (see DampingController): a 5 N*m wrist pushed past kd*|dq| = 5 N*m
+    # alternates between +-5 N*m each 5 ms step instead of settling; it must not grow.
+    model, data = _env(g1, height_m=2.0, gravity=False)
+    data.qvel[g1.dof_adr] = np.random.default_rng(1).uniform(-2.0, 2.0, g1.n_joints)
+    start = np.abs(data.qvel[g1.dof_adr]).copy()
+    rollout_protective_episode(g1, model, data, DampingController())
+    end = np.abs(data.qvel[g1.dof_adr])
+    strong = g1.torque_limit >= 25.0                                # never saturated at 2 rad/s
+    assert (end[strong] < 0.05 * start.max()).all()
+    assert end.max() <= start.max()
+
+
+# -- default pose --------------------------------------------------------------------------------
+def test_default_pose_is_the_g1_default_with_arms_adducted(g1):
+    pose, base = default_pose(g1), default_joint_pos(g1)
+    names = list(g1.joint_names)
+    for side in ("left", "right"):
+        roll = names.index(f"{side}_shoulder_roll_joint")
+        assert abs(pose[roll]) < abs(base[roll])                   # arms brought to the body
+    legs = [i for i, n in enumerate(names) if any(p in n for p in ("hip", "knee", "ankle"))]
+    np.testing.assert_array_equal(pose[legs], base[legs])
+    assert ((pose >= g1.joint_range[:, 0]) & (pose <= g1.joint_range[:, 1])).all()
+    # The pose itself touches nothing: no link-link contact when standing in it.
+    model, data = _env(g1)
+    data.qpos[g1.qpos_adr] = pose
+    mujoco.mj_forward(model, data)
+    bodies = model.geom_bodyid[data.contact.geom]
+    assert not ((bodies[:, 0] != 0) & (bodies[:, 1] != 0)).any()
+
+
+def test_default_pose_holds_its_targets(g1):
+    model, data = _env(g1, height_m=2.0, gravity=False)
+    rollout_protective_episode(g1, model, data, DefaultPoseController())
+    np.testing.assert_allclose(data.qpos[g1.qpos_adr], default_pose(g1), atol=0.02)
+    assert np.abs(data.qvel[g1.dof_adr]).max() < 0.1
+
+
+# -- nominal -------------------------------------------------------------------------------------
+def test_nominal_keeps_walking_for_a_protective_episode(g1, g1_policy):
+    model, data = _env(g1)
+    metrics = rollout_protective_episode(g1, model, data, NominalController(g1_policy, command=(0.5, 0.0, 0.0)))
+    feet = {int(np.flatnonzero(g1.body_ids == b)[0]) for b in g1.foot_body_ids}
+    others = [i for i in range(len(g1.body_ids)) if i not in feet]
+    assert data.qpos[2] > 0.65                                      # pelvis still up
+    assert metrics.contact_force_peak_n[others].max() == 0.0        # only the feet touched the ground
+    assert not metrics.illegal_contact
+    assert data.qpos[0] > 0.02                                      # it moved forward
+
+
+def test_nominal_from_history_continues_the_recording_exactly(g1, g1_policy, dataset):
+    frames = dataset.episode_frames(0, ["physics_state", "observation.policy_input", "pd_target", "factor_active"])
+    k = 10                                                          # warm-up: no factor active yet
+    assert not frames["factor_active"][k].any()
+    model, data = _restore(g1, frames["physics_state"][k])
+    controller = NominalController(g1_policy, observation_history=frames["observation.policy_input"][: k + 1])
+    controller.reset(model, data, g1)
+    command = controller.targets_and_gains(model, data, g1)
+    np.testing.assert_allclose(command.target_rad, frames["pd_target"][k], atol=1e-5)
+    apply_pd_command(model, data, actuator_ids(g1, model), command)
+    for _ in range(SUBSTEPS):
+        mujoco.mj_step(model, data)
+    state = np.zeros(mujoco.mj_stateSize(model, PHYSICS_STATE_SPEC))
+    mujoco.mj_getState(model, data, state, PHYSICS_STATE_SPEC)
+    np.testing.assert_allclose(state, frames["physics_state"][k + 1], atol=1e-4)
+
+
+def test_bad_nominal_history_is_refused(g1_policy):
+    with pytest.raises(FalldataError, match="history"):
+        NominalController(g1_policy, observation_history=np.zeros((3, 7)))
+
+
+# -- the three baselines from real falling states -------------------------------------------------
+def test_baselines_from_falling_states_measure_plausible_damage(g1, g1_policy, falling_states):
+    results = {name: [] for name in BASELINES}
+    for _, state, history in falling_states:
+        for name in BASELINES:
+            model, data = _restore(g1, state)
+            options = {"observation_history": history} if name == "nominal" else {}
+            results[name].append(rollout_protective_episode(g1, model, data, make_baseline(name, g1_policy, **options)))
+    robot_weight_n = g1.body_mass.sum() * 9.81
+    for name, trials in results.items():
+        for m in trials:
+            # A falling 33 kg robot hits the ground: more than its weight, less than ~50x it.
+            assert robot_weight_n < m.max_contact_force_n < 50 * robot_weight_n, name
+            assert 0.0 < m.max_ground_impulse_ns < 200.0, name
+            assert 0.0 < m.max_joint_reaction_force_n < 1e5 and 0.0 < m.max_joint_torque_nm < 1e4, name
+            assert m.max_torque_ratio > 0.0 and 0 <= m.max_joint_limit_violations <= g1.n_joints
+    print("\n" + format_table({name: summarise(trials) for name, trials in results.items()}))
+
+
+def test_g1_layout_protects_head_and_hands(g1):
+    layout = DamageLayout.from_robot(g1)
+    assert layout.part_names == ("head", "left_hand", "right_hand")
+    body = {n: mujoco.mj_name2id(g1.model, mujoco.mjtObj.mjOBJ_BODY, n) for n in ("torso_link", "waist_roll_link", "pelvis")}
+    assert layout.adjacent[body["torso_link"], body["waist_roll_link"]]
+    assert not layout.adjacent[body["torso_link"], body["pelvis"]]
+    head = g1.protected_geom_ids["head"][0]
+    assert g1.model.geom_bodyid[head] == body["torso_link"] and layout.geom_part[head] == 0
+    np.testing.assert_array_equal(layout.torque_limit_nm, g1.torque_limit)
+    # Standing still, the ground carries the robot's weight (PD-held, so within a few %).
+    model, data = _env(g1)
+    acc = DamageAccumulator(layout, model)
+    for _ in range(80):
+        mujoco.mj_step(model, data)
+    step = acc.update(data)
+    total = step.link_ground_force_n.sum(axis=0)
+    assert total[2] == pytest.approx(g1.body_mass.sum() * 9.81, rel=0.1)
+
+
+# -- ONNX protective policy -------------------------------------------------------------------------
+def _onnx(path, n_in: int, n_out: int = 29, metadata: dict | None = None):
+    import json
+
+    import onnx
+    from onnx import TensorProto, helper
+
+    weight = helper.make_tensor("W", TensorProto.FLOAT, [n_in, n_out], np.zeros(n_in * n_out, dtype=np.float32))
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["obs", "W"], ["action"])], "zero_policy",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, n_in])],
+        [helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, n_out])], [weight])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    for key, value in (metadata or {}).items():
+        model.metadata_props.add(key=key, value=json.dumps(value))
+    onnx.save(model, str(path))
+    return path
+
+
+def test_onnx_controller_with_the_wrong_input_size_is_refused(tmp_path):
+    with pytest.raises(FalldataError, match=f"input of size {PROTECTIVE_OBS_DIM}"):
+        OnnxController(_onnx(tmp_path / "nominal_sized.onnx", 100))
+    with pytest.raises(FalldataError, match="29 actions"):
+        OnnxController(_onnx(tmp_path / "short.onnx", PROTECTIVE_OBS_DIM, n_out=12))
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(FalldataError, match="not a valid ONNX"):
+        OnnxController(tmp_path / "junk.onnx")
+    with pytest.raises(FalldataError, match="not found"):
+        OnnxController(tmp_path / "missing.onnx")
+
+
+def test_onnx_controller_observation_contract(g1, tmp_path):
+    # A zero policy: only the interface is exercised here (no protective policy exists yet).
+    controller = OnnxController(_onnx(tmp_path / "zero.onnx", PROTECTIVE_OBS_DIM, metadata={"action_scale": 0.5}))
+    model, data = _env(g1, height_m=2.0, gravity=False)
+    data.qvel[g1.dof_adr] = 0.3
+    controller.reset(model, data, g1)
+    command = controller.targets_and_gains(model, data, g1)
+    np.testing.assert_allclose(command.target_rad, default_joint_pos(g1))     # zero action -> default pose
+    frames = controller.last_observation.reshape(PROTECTIVE_HISTORY, -1)
+    np.testing.assert_array_equal(frames[0], frames[-1])                      # history filled at the switch
+    np.testing.assert_allclose(frames[-1][8 + 29:8 + 58], 0.3, rtol=1e-6)     # dq after rp, w, g, q
+    assert frames[-1][2 + 3 + 2] == pytest.approx(-1.0)                       # upright: gravity along -z
+    metrics = rollout_protective_episode(g1, model, data, controller, n_steps=3)
+    assert metrics.n_sim_steps == 3 * SUBSTEPS
+
+
+def test_unknown_baseline_is_refused(g1_policy):
+    with pytest.raises(FalldataError, match="unknown baseline"):
+        make_baseline("flail", g1_policy)
+    with pytest.raises(FalldataError, match="needs the nominal policy"):
+        make_baseline("nominal")
