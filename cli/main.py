@@ -161,6 +161,51 @@ def report(
     typer.echo(f"wrote {path}")
 
 
+@app.command("sample-init")
+def sample_init_cmd(
+    dataset: Optional[Path] = typer.Argument(None, help="Dataset directory (stage 2)."),
+    out: Path = typer.Option(..., "--out", help="New directory for the init-state set."),
+    predictor: Optional[Path] = typer.Option(None, "--predictor", help="Predictor run directory (stage 2)."),
+    stage: int = typer.Option(2, "--stage", help="2: unsafe states from the dataset; 1: random near-default poses."),
+    threshold: Optional[float] = typer.Option(
+        None, "--threshold", help="fall_prob threshold in (0, 1) (default: the run's eval threshold, else 0.5)."),
+    max_per_episode: int = typer.Option(0, "--max-per-episode", help="At most this many states per episode (0: all)."),
+    states: int = typer.Option(4096, "--states", help="Stage 1: number of random states offered."),
+    seed: int = typer.Option(0, "--seed", help="Stage 1 sampler seed."),
+) -> None:
+    """Initial states for protective episodes, restored and filtered for penetration and self-collision."""
+    from falldata.init_states import sample_init
+
+    manifest = _run(sample_init, dataset, out, predictor, stage, threshold, max_per_episode, states, seed,
+                    progress=sys.stderr.isatty())
+    counts = manifest["counts"]
+    rejected = ", ".join(f"{k} {v}" for k, v in counts["rejected"].items())
+    typer.echo(f"{out}: offered {counts['offered']}, kept {counts['kept']}, rejected {rejected}")
+
+
+@app.command("eval-damage")
+def eval_damage_cmd(
+    init_dir: Path = typer.Argument(..., help="Init-state set (falldata sample-init)."),
+    controller: list[str] = typer.Option(
+        ..., "--controller", help="nominal, default-pose, damping, or PATH.onnx; repeat for one row each."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Evaluate only the first N states."),
+    robot_xml: Optional[Path] = typer.Option(None, "--robot-xml", help="Robot MJCF (must match the set's)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default: INIT_DIR/eval)."),
+) -> None:
+    """The paper's damage table (tau, f_joint, f_contact, J, N_illegal, N_limit, R_torque) per controller.
+
+    Each trial runs 40 control steps at 50 Hz (PD at 200 Hz) from an init state.
+    """
+    from falldata.eval_damage import eval_damage
+
+    if limit is not None and limit < 1:
+        _fail("--limit must be positive")
+    result = _run(eval_damage, init_dir, controller, workers, limit, robot_xml, out, progress=sys.stderr.isatty())
+    typer.echo(result["table"])
+    typer.echo(f"wrote {result['out_dir']}/damage.md and damage.json ({result['n_states']} states)")
+
+
 @app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("demo_out"), help="Where the demo writes its dataset and files."),

@@ -1,0 +1,136 @@
+"""`falldata eval-damage`: roll every initial state under each controller, report the damage.
+
+Each trial switches to the controller at the init state and runs the paper's protective
+episode (40 control steps at 50 Hz, PD at 200 Hz); the metrics are falldata.damage's.
+Trials run in worker processes (each builds the robot once); results are the paper's
+table, one row per controller, as Markdown and JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from falldata.controllers import BASELINES, OnnxController, make_baseline, rollout_protective_episode
+from falldata.damage import DamageAccumulator, DamageLayout, format_table, summarise
+from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
+from falldata.errors import FalldataError
+from falldata.init_states import open_init_states
+from falldata.nominal import NominalPolicy
+from falldata.replay import episode_model, restore_step
+from falldata.robot import build_robot
+
+
+def check_controller_name(name: str) -> None:
+    if name in BASELINES:
+        return
+    if name.endswith(".onnx"):
+        OnnxController(name)         # refuses a missing or mismatched file now, not in a worker
+        return
+    raise FalldataError(f"unknown controller {name!r}: use {', '.join(BASELINES)} or PATH.onnx")
+
+
+def _controller(name: str, policy: NominalPolicy, nominal_input: np.ndarray | None):
+    if name == "nominal":
+        return make_baseline("nominal", policy, observation_history=nominal_input)
+    if name in BASELINES:
+        return make_baseline(name, policy)
+    return OnnxController(name)
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(policy_name: str, robot_xml: str | None) -> None:
+    policy = NominalPolicy(policy_name)
+    robot = build_robot(policy.contract, robot_xml)
+    _WORKER.update(policy=policy, robot=robot)
+
+
+def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
+    policy, robot = _WORKER["policy"], _WORKER["robot"]
+    results = []
+    for row in rows:
+        model = episode_model(robot, row["factors_json"], row["time_s"]) if row["factors_json"] != "[]" else None
+        model = model if model is not None else robot.model
+        data = restore_step(model, row["physics_state"])
+        nominal_input = row["nominal_policy_input"][None] if row["has_nominal_input"] else None
+        controller = _controller(controller_name, policy, nominal_input)
+        accumulator = DamageAccumulator(DamageLayout.from_robot(robot), model)
+        metrics = rollout_protective_episode(robot, model, data, controller, accumulator=accumulator)
+        results.append({k: v for k, v in asdict(metrics).items() if np.isscalar(v)})
+    return results
+
+
+def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = None, limit: int | None = None,
+                robot_xml: Path | None = None, out_dir: Path | None = None, progress: bool = False) -> dict:
+    """Evaluate `controllers` on the init-state set; returns {controller: summary}."""
+    if not controllers:
+        raise FalldataError("give at least one --controller")
+    for name in controllers:
+        check_controller_name(name)
+    init = open_init_states(init_dir)
+    policy_name = init.manifest["source"].get("policy", "ppo")
+    policy = NominalPolicy(policy_name)
+    xml = robot_xml or (init.manifest["robot"]["xml"] if Path(init.manifest["robot"]["xml"]).is_file() else None)
+    robot = build_robot(policy.contract, xml)
+    if robot.model_sha256 != init.manifest["robot"]["sha256"]:
+        raise FalldataError(f"init-state set {init_dir} was made with another robot model (sha256 differs)")
+    states = init.states()
+    n = len(states["physics_state"]) if limit is None else min(limit, len(states["physics_state"]))
+    rows = [{key: states[key][i] for key in ("physics_state", "factors_json", "time_s", "nominal_policy_input",
+                                             "has_nominal_input")} for i in range(n)]
+    workers = max(1, workers or os.cpu_count() or 1)
+    chunk = max(1, min(32, n // (4 * workers) or 1))
+    batches = [rows[i: i + chunk] for i in range(0, n, chunk)]
+    summaries: dict[str, dict] = {}
+    context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    bar = _bar(progress, n * len(controllers))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
+                             initargs=(policy_name, xml and str(xml))) as pool:
+        for name in controllers:
+            trials: list[dict] = []
+            for result in pool.map(_run_trials, [name] * len(batches), batches):
+                trials.extend(result)
+                bar(len(result))
+            summaries[name] = summarise([_Metrics(t) for t in trials])
+    _bar_close(bar)
+    out_dir = Path(out_dir) if out_dir else Path(init_dir) / "eval"
+    table = format_table(summaries)
+    atomic_write_bytes(out_dir / "damage.md", (table + "\n").encode())
+    atomic_write_json(out_dir / "damage.json", {"n_states": n, "controllers": summaries})
+    return {"table": table, "summaries": summaries, "n_states": n, "out_dir": str(out_dir)}
+
+
+class _Metrics:
+    """Attribute view of a metrics dict (what summarise reads)."""
+
+    def __init__(self, values: dict):
+        self.__dict__.update(values)
+
+
+def _bar(enabled: bool, total: int):
+    if not enabled:
+        return lambda k: None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    progress = Progress(TextColumn("[bold]eval-damage"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    task = progress.add_task("trials", total=total)
+    progress.start()
+
+    def advance(k: int) -> None:
+        progress.advance(task, k)
+
+    advance.progress = progress
+    return advance
+
+
+def _bar_close(bar) -> None:
+    if hasattr(bar, "progress"):
+        bar.progress.stop()

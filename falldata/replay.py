@@ -1,0 +1,42 @@
+"""Rebuild the exact simulation of a recorded step: the episode's model edits plus its state.
+
+`physics_state` holds MuJoCo's state, but two factors also edit the *model* at their onset
+(foot trip adds geometry, dynamics mismatch rescales the PD gains and moves the torso CoM).
+`episode_model` re-applies those edits from the episode's recorded `factors_json`, so that
+`restore_step` continues a recorded step bit-exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import mujoco
+import numpy as np
+
+from falldata.factors.dynamics_mismatch import apply_dynamics_mismatch
+from falldata.factors.foot_trip import apply_trip_geometry
+from falldata.features import PHYSICS_STATE_SPEC
+from falldata.robot import RobotModel
+
+
+def episode_model(robot: RobotModel, factors_json: str, time_s: float) -> mujoco.MjModel:
+    """A copy of the robot's model with the edits of every factor whose onset was <= time_s."""
+    model = copy.deepcopy(robot.model)
+    for factor in json.loads(factors_json):
+        onset = factor.get("onset_s")
+        if onset is None or onset > time_s + 1e-9:
+            continue
+        if factor["name"] == "foot_trip" and factor.get("realized"):
+            apply_trip_geometry(robot, model, factor["realized"]["geometry"])
+        elif factor["name"] == "dynamics_mismatch":
+            apply_dynamics_mismatch(robot, model, factor["params"])
+    return model
+
+
+def restore_step(model: mujoco.MjModel, physics_state: np.ndarray) -> mujoco.MjData:
+    """New MjData in the recorded state (derived quantities computed by mj_forward)."""
+    data = mujoco.MjData(model)
+    mujoco.mj_setState(model, data, np.asarray(physics_state, dtype=np.float64), PHYSICS_STATE_SPEC)
+    mujoco.mj_forward(model, data)
+    return data
