@@ -36,10 +36,16 @@ _CACHE: dict = {}
 def _simulator(setup: WorkerSetup):
     """The worker's simulator, built once per process and setup."""
     if _CACHE.get("setup") != setup:
+        import mujoco
+
         from falldata.nominal import NominalPolicy
         from falldata.robot import build_robot
         from falldata.simulator import FallSimulator
 
+        # Divergence is detected from MjData.warning and recorded as the episode's
+        # invalid_reason; MuJoCo's default handler would also print it and append to
+        # MUJOCO_LOG.TXT in the working directory.
+        mujoco.set_mju_user_warning(lambda message: None)
         policy = NominalPolicy(setup.policy)
         robot = build_robot(policy.contract, setup.robot_xml)
         _CACHE.update(setup=setup, policy=policy, table=table_from_json(setup.config.factor_table),
