@@ -149,6 +149,25 @@ def validate(
 
 
 @app.command()
+def view(
+    source: Path = typer.Argument(..., help="An episode .mcap file, or a dataset directory with --episode."),
+    episode: Optional[int] = typer.Option(None, "--episode", help="Episode index (when SOURCE is a dataset)."),
+    save: Optional[Path] = typer.Option(None, "--save", help="Write a .rrd file instead of opening a viewer."),
+    connect: Optional[str] = typer.Option(None, "--connect", help="Stream to a running Rerun viewer (URL or host:port)."),
+    predictor: Optional[Path] = typer.Option(None, "--predictor", help="Predictor run: adds its fall probability."),
+    labels: str = typer.Option("default", "--labels", help="Label set drawn as the safe/ambiguous/falling band."),
+    spawn: bool = typer.Option(True, "--spawn/--no-spawn", help="Spawn a Rerun viewer when neither --save nor --connect."),
+) -> None:
+    """Watch an episode in Rerun: G1 meshes over sim time, scene, pelvis, contacts, torques, events, labels."""
+    from falldata.viewer import view_episode
+
+    info = _run(view_episode, source, episode, save, connect, predictor, labels, spawn)
+    timings = ", ".join(f"{k} {v:.2f} s" for k, v in info["timings_s"].items() if isinstance(v, (int, float)))
+    typer.echo(f"episode {info['episode_index']}: {info['steps']} steps ({info['duration_s']:.2f} s), "
+               f"{len(info['entities'])} entities; {timings}" + (f"; wrote {save}" if save else ""))
+
+
+@app.command()
 def report(
     dataset: Path = typer.Argument(..., help="Dataset directory."),
     predictor: Optional[Path] = typer.Option(None, "--predictor", help="Predictor run directory (adds FAR/lead-time plots)."),
