@@ -1,0 +1,99 @@
+"""FAR and lead time (paper Sec. IV-B) from per-step fall probabilities; pure functions.
+
+Definitions (one for every run, so ablation rows compare):
+  * stable steps: safe under the evaluation segmentation - every step of a recovered
+    episode, and steps t <= 2T/3 of a falling one (`safe_until`, default "2T/3", the
+    paper's t1), whatever boundaries the model was trained with.
+  * an alarm is a step with fall_prob >= threshold; only steps t <= T count (post-impact
+    steps are excluded, as in the labels).
+  * FAR = alarms on stable steps / stable steps, over all evaluated episodes.
+  * lead time of a fall = T - time of its first alarm (anywhere before impact, since a
+    deployed predictor hands over to the fall policy on its first alarm); a fall with no
+    alarm at t <= T is missed and has no lead time. lead_time_mean_s is over detected falls.
+  * detected_before_0_1s_share = falls with lead time >= 0.1 s / all falls;
+    missed_share = missed falls / all falls; early_alarm_share = falls whose first alarm
+    is on a stable step (t <= 2T/3: probably a false alarm rather than a detection).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MIN_LEAD_S = 0.1
+TOLERANCE_S = 1e-9
+DEFAULT_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
+
+
+@dataclass
+class EpisodePrediction:
+    episode_index: int
+    fall_prob: np.ndarray             # [L] per step, steps t = k / fps
+    stable: np.ndarray                # [L] bool: stable step (counts towards FAR)
+    counted: np.ndarray               # [L] bool: t <= T (or every step of a recovered episode)
+    impact_time_s: float | None       # None: recovered
+    times_s: np.ndarray               # [L]
+    factors: tuple[str, ...] = ()
+
+
+def first_alarm(pred: EpisodePrediction, threshold: float) -> int | None:
+    alarms = np.flatnonzero((pred.fall_prob >= threshold) & pred.counted)
+    return int(alarms[0]) if alarms.size else None
+
+
+def per_fall(preds: list[EpisodePrediction], threshold: float) -> list[dict]:
+    """One row per falling episode: impact, first alarm, lead time (None: missed)."""
+    rows = []
+    for p in preds:
+        if p.impact_time_s is None:
+            continue
+        k = first_alarm(p, threshold)
+        rows.append({"episode_index": p.episode_index, "impact_time_s": p.impact_time_s,
+                     "first_alarm_s": None if k is None else round(float(p.times_s[k]), 9),
+                     "lead_time_s": None if k is None else round(float(p.impact_time_s - p.times_s[k]), 9),
+                     "early_alarm": False if k is None else bool(p.stable[k])})
+    return rows
+
+
+def compute_metrics(preds: list[EpisodePrediction], threshold: float) -> dict:
+    n_stable = int(sum(int(p.stable.sum()) for p in preds))
+    n_false = int(sum(int(((p.fall_prob >= threshold) & p.stable).sum()) for p in preds))
+    falls = per_fall(preds, threshold)
+    detected = np.asarray([f["lead_time_s"] for f in falls if f["lead_time_s"] is not None], dtype=np.float64)
+    n_falls = len(falls)
+    share = (lambda k: k / n_falls) if n_falls else (lambda k: None)
+    return {
+        "threshold": float(threshold),
+        "far": n_false / n_stable if n_stable else None,
+        "n_false_alarms": n_false,
+        "n_safe_steps": n_stable,
+        "n_episodes": len(preds),
+        "n_falls": n_falls,
+        "n_detected": int(detected.size),
+        "lead_time_mean_s": float(detected.mean()) if detected.size else None,
+        "lead_time_median_s": float(np.median(detected)) if detected.size else None,
+        "detected_before_0_1s_share": share(int((detected >= MIN_LEAD_S - TOLERANCE_S).sum())),
+        "missed_share": share(n_falls - int(detected.size)),
+        "early_alarm_share": share(sum(f["early_alarm"] for f in falls)),
+    }
+
+
+def lead_time_distribution(lead_times: list[float | None]) -> dict:
+    detected = np.asarray([x for x in lead_times if x is not None], dtype=np.float64)
+    if detected.size == 0:
+        return {"quantiles_s": {}, "histogram": {"edges_s": [], "counts": []}}
+    edges = np.round(np.arange(0.0, max(detected.max(), 0.1) + 0.1, 0.1), 6)
+    counts, _ = np.histogram(detected, bins=edges)
+    quantiles = {f"p{q}": float(np.percentile(detected, q)) for q in (5, 10, 25, 50, 75, 90, 95)}
+    return {"min_s": float(detected.min()), "max_s": float(detected.max()), "std_s": float(detected.std()),
+            "quantiles_s": quantiles, "histogram": {"edges_s": edges.tolist(), "counts": counts.tolist()}}
+
+
+def threshold_sweep(preds: list[EpisodePrediction], thresholds=DEFAULT_THRESHOLDS) -> list[dict]:
+    rows = []
+    for threshold in thresholds:
+        m = compute_metrics(preds, threshold)
+        rows.append({k: m[k] for k in ("threshold", "far", "lead_time_mean_s", "lead_time_median_s",
+                                       "detected_before_0_1s_share", "missed_share", "early_alarm_share")})
+    return rows

@@ -1,0 +1,358 @@
+"""`falldata train-predictor`: fit the fall predictor on a labelled dataset (paper Sec. III-C).
+
+Loss: NLL (cross-entropy over 2 classes) per step, averaged over the batch's counted steps.
+  * masked (default): ambiguous steps (t1 < t <= t2) get no gradient, as in the paper.
+  * --no-mask: ambiguous steps are trained as falling. The paper's unmasked rows set
+    t1 = t2, i.e. a single boundary after which everything is falling; with a label set
+    whose t1 < t2, --no-mask is therefore the unmasked model with boundary t1 (the
+    ambiguous segment joins the falling one). With t1 = t2 the flag changes nothing.
+  * excluded steps (post-impact, invalid episodes) never count.
+Adam (lr 1e-3, L2 weight decay 1e-4), 5 epochs of batches of 4096 sequences; the split is
+80/20 by episode over the valid episodes, deterministic from the seed; features are
+normalised with mean/std of the training split's steps only.
+
+RUN_DIR gets: model.pt (state dict + config), config.json (the deployment contract, see
+predictor/README.md), train_metrics.json, training_curve.png, predictor.onnx.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
+from falldata.dataset.reader import open_dataset
+from falldata.errors import FalldataError
+from falldata.labels import dataset_fps, open_labels
+from predictor.batching import DEFAULT_CHUNK_STEPS, IGNORE, batches, chunks, targets
+from predictor.data import Normalizer, Sequences, load_groups, split_episodes
+from predictor.export import INPUTS, OUTPUTS, onnx_bytes
+from predictor.features import feature_spec
+from predictor.memory import keep_freed_memory
+from predictor.models import ARCHS, build_model
+
+RUN_FORMAT = "falldata-predictor-run"
+RUN_VERSION = 1
+CHECKPOINT = "model.pt"
+CONFIG = "config.json"
+METRICS = "train_metrics.json"
+CURVE = "training_curve.png"
+ONNX = "predictor.onnx"
+#: Written by predictor.evaluate into RUN_DIR/eval/; a retrained run drops the stale ones.
+EVAL_DIR = "eval"
+EVAL_FILES = ("metrics.json", "threshold_sweep.csv", "threshold_sweep.png")
+Log = Callable[[str], None] | None
+
+
+@dataclass
+class TrainConfig:
+    labels: str = "default"            # label set name under DATASET/labels/
+    arch: str = "gru"                  # gru | mlp
+    mask: bool = True                  # mask ambiguous steps out of the loss
+    epochs: int = 5
+    seed: int = 0
+    batch_size: int = 4096             # sequences per optimizer step
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.2
+    chunk_steps: int = DEFAULT_CHUNK_STEPS   # padded steps per forward/backward piece (speed only)
+    threads: int | None = None         # torch intra-op threads; None = see default_threads()
+
+
+@dataclass
+class TrainSummary:
+    run_dir: Path
+    arch: str
+    train_episodes: int
+    val_episodes: int
+    train_loss: float
+    val_loss: float
+    elapsed_s: float
+    sequences_per_s: float
+    history: dict = field(default_factory=dict)
+
+
+def available_threads() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+def idle_cores(sample_s: float = 0.25) -> float | None:
+    """Cores left idle by other processes over `sample_s` seconds (/proc/stat; None elsewhere)."""
+    def snapshot():
+        with open("/proc/stat") as handle:
+            values = [int(v) for v in handle.readline().split()[1:]]
+        return values[3] + values[4], sum(values[:8])        # idle + iowait, total jiffies
+    try:
+        idle0, total0 = snapshot()
+        time.sleep(sample_s)                                 # we are idle while sampling
+        idle1, total1 = snapshot()
+    except (OSError, ValueError, IndexError):
+        return None
+    if total1 <= total0:
+        return None
+    return (idle1 - idle0) / (total1 - total0) * (os.cpu_count() or 1)
+
+
+def default_threads(batch_size: int) -> int:
+    """Torch threads for a batch: one per 512 sequences, up to the cores other work leaves us.
+
+    Per time step the GRU multiplies a [batch, 64] state; below a few hundred rows the
+    work per step is too small to split. And OpenMP threads that must share cores with
+    other busy processes stall each other at every step's barrier. Measured on 2 cores,
+    s per 4096-sequence batch: idle machine 2 threads ~2.3, 1 thread ~3.5; one core busy
+    elsewhere 2 threads 2.3, 1 thread 3.5; both cores busy (load ~5) 2 threads ~18, 1
+    thread ~3.5. So: the core we run on plus the cores idle right now (0.25 s sample).
+    """
+    wanted = min(available_threads(), max(1, batch_size // 512))
+    if wanted == 1:
+        return 1
+    idle = idle_cores()
+    return wanted if idle is None else max(1, min(wanted, 1 + int(idle + 0.25)))
+
+
+def _loss_sum(model, chunk) -> tuple[torch.Tensor, int, int]:
+    """(summed NLL, counted steps, correct predictions) of one chunk."""
+    logits = model(chunk.x)
+    flat_y = chunk.y.reshape(-1)
+    loss = F.cross_entropy(logits.reshape(-1, 2), flat_y, ignore_index=IGNORE, reduction="sum")
+    counted = flat_y != IGNORE
+    correct = int((logits.detach().reshape(-1, 2).argmax(-1)[counted] == flat_y[counted]).sum())
+    return loss, int(counted.sum()), correct
+
+
+def evaluate_loss(model, seqs: Sequences, y_flat: np.ndarray, batch_size: int, chunk_steps: int) -> tuple[float, float]:
+    """(mean NLL, accuracy) over the counted steps of `seqs`."""
+    total, count, correct = 0.0, 0, 0
+    model.eval()
+    with torch.no_grad():
+        for batch in batches(len(seqs), batch_size, None):
+            for chunk in chunks(seqs, batch, y_flat, chunk_steps):
+                loss, n, c = _loss_sum(model, chunk)
+                total, count, correct = total + float(loss), count + n, correct + c
+    model.train()
+    return (total / count, correct / count) if count else (float("nan"), float("nan"))
+
+
+def fit(model, train: Sequences, y_train: np.ndarray, val: Sequences, y_val: np.ndarray, cfg: TrainConfig,
+        log: Log = None) -> dict:
+    """Train `model` in place on normalised sequences; returns the loss history."""
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng([cfg.seed, 0xBA7C])
+    history = {"step_epoch": [], "step_loss": [], "epoch": [], "train_loss": [], "val_loss": [], "val_accuracy": []}
+    model.train()
+    with keep_freed_memory():
+        for epoch in range(cfg.epochs):
+            _epoch(model, optimizer, train, y_train, val, y_val, cfg, rng, epoch, history, log)
+    return history
+
+
+def _epoch(model, optimizer, train, y_train, val, y_val, cfg, rng, epoch, history, log) -> None:
+    """One pass over the training set in random batches, then the validation loss."""
+    epoch_batches = batches(len(train), cfg.batch_size, rng)
+    epoch_total, epoch_count = 0.0, 0
+    for b, batch in enumerate(epoch_batches):
+        pieces = chunks(train, batch, y_train, cfg.chunk_steps)
+        counted = int(sum(int((p.y != IGNORE).sum()) for p in pieces))
+        if counted == 0:
+            continue
+        optimizer.zero_grad(set_to_none=True)
+        batch_loss = 0.0
+        for piece in pieces:
+            loss, _, _ = _loss_sum(model, piece)
+            (loss / counted).backward()       # accumulates the full-batch mean gradient
+            batch_loss += float(loss.detach())
+        optimizer.step()
+        history["step_epoch"].append(epoch + (b + 1) / len(epoch_batches))
+        history["step_loss"].append(batch_loss / counted)
+        epoch_total, epoch_count = epoch_total + batch_loss, epoch_count + counted
+    val_loss, val_acc = evaluate_loss(model, val, y_val, cfg.batch_size, cfg.chunk_steps)
+    history["epoch"].append(epoch + 1)
+    history["train_loss"].append(epoch_total / max(epoch_count, 1))
+    history["val_loss"].append(val_loss)
+    history["val_accuracy"].append(val_acc)
+    if log:
+        log(f"epoch {epoch + 1}/{cfg.epochs}: train loss {history['train_loss'][-1]:.4f}, "
+            f"val loss {val_loss:.4f}, val accuracy {val_acc:.4f}")
+
+
+def _plot_curve(history: dict, title: str) -> bytes:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    ax.plot(history["step_epoch"], history["step_loss"], lw=1, alpha=0.6, label="train (per batch)")
+    ax.plot(history["epoch"], history["train_loss"], "o-", label="train (epoch)")
+    ax.plot(history["epoch"], history["val_loss"], "s-", label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("NLL per counted step")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", metadata={"Software": None})
+    plt.close(fig)
+    return buffer.getvalue()
+
+
+def train_predictor(dataset_dir: Path, out: Path, labels: str = "default", arch: str = "gru", mask: bool = True,
+                    epochs: int = 5, seed: int = 0, batch_size: int = 4096, threads: int | None = None,
+                    log: Log = None) -> TrainSummary:
+    """Train a fall predictor on DATASET's label set `labels`; write the run to `out`."""
+    cfg = TrainConfig(labels=labels, arch=arch, mask=mask, epochs=epochs, seed=seed, batch_size=batch_size,
+                      threads=threads)
+    return train_with_config(Path(dataset_dir), Path(out), cfg, log)
+
+
+def train_with_config(dataset_dir: Path, out: Path, cfg: TrainConfig, log: Log = None) -> TrainSummary:
+    if cfg.arch not in ARCHS:
+        raise FalldataError(f"unknown --arch {cfg.arch!r}: choose one of {', '.join(ARCHS)}")
+    if cfg.epochs < 1 or cfg.batch_size < 1:
+        raise FalldataError("--epochs and the batch size must be positive")
+    started = time.perf_counter()
+    dataset = open_dataset(dataset_dir)
+    label_set = open_labels(dataset, cfg.labels)
+    spec = feature_spec(dataset.manifest)
+    usable = {e: lab for e, lab in label_set.of_episode().items() if (lab >= 0).any()}
+    train_eps, val_eps = split_episodes(np.fromiter(usable, dtype=np.int64), cfg.seed, cfg.val_fraction)
+    train, val = load_groups(dataset, spec, [{int(e): usable[int(e)] for e in train_eps},
+                                             {int(e): usable[int(e)] for e in val_eps}])
+    normalizer = Normalizer.fit(train.features)             # training split only
+    normalizer.apply(train.features, inplace=True)
+    normalizer.apply(val.features, inplace=True)
+    y_train, y_val = targets(train.labels, cfg.mask), targets(val.labels, cfg.mask)
+    for target, what in ((0, "safe"), (1, "falling")):
+        if not (y_train == target).any():
+            raise FalldataError(f"the training split of {dataset.root} has no {what} steps under label set "
+                                f"{cfg.labels!r}; generate more episodes")
+
+    threads = cfg.threads or default_threads(cfg.batch_size)
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(cfg.seed)
+        model = build_model(cfg.arch, spec.size)
+        fit_started = time.perf_counter()
+        history = fit(model, train, y_train, val, y_val, cfg, log)
+        fit_s = time.perf_counter() - fit_started
+        model.eval()
+        onnx = onnx_bytes(model, normalizer)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+    config = run_config(dataset, label_set, spec, normalizer, model, cfg, train_eps, val_eps)
+    metrics = {
+        "train_loss": history["train_loss"][-1], "val_loss": history["val_loss"][-1],
+        "val_accuracy": history["val_accuracy"][-1], "history": history,
+        "train_sequences": len(train), "val_sequences": len(val),
+        "train_steps": int(len(train.labels)), "counted_train_steps": int((y_train != IGNORE).sum()),
+        "fit_s": fit_s, "sequences_per_s": len(train) * cfg.epochs / fit_s if fit_s > 0 else None,
+        "threads": threads,
+    }
+    checkpoint = io.BytesIO()
+    torch.save({"format": RUN_FORMAT, "config": config, "state_dict": model.state_dict()}, checkpoint)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in EVAL_FILES:
+        (out / EVAL_DIR / name).unlink(missing_ok=True)
+    atomic_write_bytes(out / CHECKPOINT, checkpoint.getvalue())
+    atomic_write_bytes(out / ONNX, onnx)
+    atomic_write_json(out / METRICS, metrics)
+    atomic_write_bytes(out / CURVE, _plot_curve(history, f"{cfg.arch}, labels {cfg.labels}, "
+                                                        f"{'masked' if cfg.mask else 'unmasked'}"))
+    atomic_write_json(out / CONFIG, config)     # last: marks the run complete
+    return TrainSummary(run_dir=out, arch=cfg.arch, train_episodes=len(train), val_episodes=len(val),
+                        train_loss=metrics["train_loss"], val_loss=metrics["val_loss"],
+                        elapsed_s=time.perf_counter() - started, sequences_per_s=metrics["sequences_per_s"] or 0.0,
+                        history=history)
+
+
+def run_config(dataset, label_set, spec, normalizer, model, cfg: TrainConfig, train_eps, val_eps) -> dict:
+    """config.json: everything needed to rebuild, evaluate or deploy the predictor."""
+    names = spec.names
+    return {
+        "format": RUN_FORMAT, "version": RUN_VERSION,
+        "arch": cfg.arch,
+        "hidden_size": getattr(model, "hidden_size", None),
+        "window": getattr(model, "window", None),
+        "state_size": model.state_size,
+        "n_features": spec.size,
+        "feature_names": names,
+        "feature_sources": spec.sources,
+        "normalization": {"mean": normalizer.mean.tolist(), "std": normalizer.std.tolist(),
+                          "note": "x_norm = (x - mean) / std, training split only; applied inside predictor.onnx"},
+        "fps": dataset_fps(dataset),
+        "labels": {"name": label_set.name, "t1": label_set.manifest["t1"], "t2": label_set.manifest["t2"],
+                   "post_impact": label_set.manifest.get("post_impact")},
+        "mask_ambiguous": cfg.mask,
+        "ambiguous_steps": "ignored" if cfg.mask else "trained as falling",
+        "train": {k: v for k, v in asdict(cfg).items() if k not in ("labels", "arch", "mask")},
+        "dataset": {"path": str(dataset.root.resolve()), "config_hash": dataset.manifest.get("config_hash"),
+                    "episodes": int(sum(s["episodes"] for s in dataset.shards))},
+        "split": {"seed": cfg.seed, "val_fraction": cfg.val_fraction,
+                  "train_episodes": [int(e) for e in train_eps], "val_episodes": [int(e) for e in val_eps]},
+        "onnx": {
+            "file": ONNX, "inputs": {INPUTS[0]: ["batch", spec.size], INPUTS[1]: [1, "batch", model.state_size]},
+            "outputs": {OUTPUTS[0]: ["batch"], OUTPUTS[1]: [1, "batch", model.state_size]},
+            "initial_hidden": "zeros at episode start", "step_s": 1.0 / dataset_fps(dataset),
+        },
+    }
+
+
+def read_run_config(run_dir: Path) -> dict:
+    """config.json of a finished run directory (refusing anything else)."""
+    run_dir = Path(run_dir)
+    if not (run_dir / CONFIG).is_file():
+        raise FalldataError(f"{run_dir} is not a predictor run (no {CONFIG}); train one with `falldata train-predictor`")
+    try:
+        config = json.loads((run_dir / CONFIG).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise FalldataError(f"{run_dir / CONFIG} is corrupted ({exc})") from None
+    if not isinstance(config, dict) or config.get("format") != RUN_FORMAT or config.get("arch") not in ARCHS:
+        raise FalldataError(f"{run_dir / CONFIG} is not a falldata predictor config")
+    return config
+
+
+def load_model(run_dir: Path, config: dict) -> tuple[torch.nn.Module, Normalizer]:
+    """(model in eval mode, normaliser) of the run whose config.json is `config`."""
+    run_dir = Path(run_dir)
+    try:
+        payload = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True)
+        model = build_model(config["arch"], int(config["n_features"]))
+        model.load_state_dict(payload["state_dict"])
+        normalizer = Normalizer.from_json(config["normalization"])
+    except FileNotFoundError:
+        raise FalldataError(f"{run_dir}: missing {CHECKPOINT}") from None
+    except (RuntimeError, KeyError, EOFError, ValueError, TypeError) as exc:
+        raise FalldataError(f"{run_dir / CHECKPOINT} does not load ({str(exc).splitlines()[0]})") from None
+    model.eval()
+    return model, normalizer
+
+
+def load_run(run_dir: Path) -> tuple[dict, torch.nn.Module, Normalizer]:
+    """(config, model in eval mode, normaliser) of a finished run directory."""
+    config = read_run_config(run_dir)
+    return (config, *load_model(run_dir, config))
+
+
+def check_features(config: dict, spec, where: str) -> None:
+    """Refuse a run whose feature vector differs from the one `spec` builds from a dataset."""
+    if config.get("feature_names") != spec.names:
+        raise FalldataError(f"run was trained on another feature set ({config.get('n_features')} features) "
+                            f"than {where} provides ({spec.size})")
+    theirs = [s.get("offset") for s in config.get("feature_sources", [])]
+    ours = [s["offset"] for s in spec.sources]
+    if len(theirs) != len(ours) or not np.allclose(theirs, ours, atol=1e-6):
+        raise FalldataError(f"run was trained with another default joint pose (q - q_default) than {where}")

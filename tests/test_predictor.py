@@ -1,0 +1,332 @@
+"""Fall predictor: features, split, normalisation, training, streaming ONNX, FAR/LT, bad input.
+
+One small real dataset (generated once for the module) and one short GRU and MLP run on it;
+everything else is asserted against values computed here independently.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from falldata.dataset.reader import open_dataset
+from falldata.errors import FalldataError
+from falldata.generate import generate_dataset
+from falldata.labels import AMBIGUOUS, EXCLUDED, FALLING, SAFE, label_dataset, open_labels
+from predictor.ablate import ROWS, ablate_predictor
+from predictor.batching import IGNORE, chunks, targets
+from predictor.data import Sequences, load_sequences, split_episodes
+from predictor.evaluate import eval_predictor, predict
+from predictor.export import stream_onnx
+from predictor.features import feature_spec
+from predictor.metrics import EpisodePrediction, compute_metrics
+from predictor.train import load_run, train_predictor
+
+FPS = 50.0
+TRAIN_EPOCHS = 12
+TRAIN_BATCH = 8
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("predictor") / "ds"
+    generate_dataset(root, episodes=40, workers=2, progress=False, seed=3)
+    label_dataset(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def gru_run(dataset_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "gru"
+    train_predictor(dataset_dir, out, arch="gru", epochs=TRAIN_EPOCHS, batch_size=TRAIN_BATCH, seed=0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def mlp_run(dataset_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "mlp"
+    train_predictor(dataset_dir, out, arch="mlp", epochs=3, batch_size=TRAIN_BATCH, seed=0)
+    return out
+
+
+def manual_features(dataset, episode: int) -> np.ndarray:
+    """s_t straight from the columns, written out independently of predictor.features."""
+    f = dataset.episode_frames(episode, ["observation.pelvis_roll_pitch", "observation.base_ang_vel",
+                                         "observation.state", "observation.joint_vel"])
+    default = np.asarray(dataset.manifest["policy"]["default_joint_pos"])
+    return np.concatenate([f["observation.pelvis_roll_pitch"], f["observation.base_ang_vel"],
+                           f["observation.state"] - default, f["observation.joint_vel"]], axis=1)
+
+
+def steps_until_impact(dataset, episode: int) -> int:
+    row = dataset.episode_row(episode)
+    if not row["fell"]:
+        return row["length"]
+    return int(np.sum(np.arange(row["length"]) / FPS <= row["impact_time_s"] + 1e-9))
+
+
+def test_feature_vector_and_sources(dataset_dir):
+    dataset = open_dataset(dataset_dir)
+    spec = feature_spec(dataset.manifest)
+    assert spec.size == 63 == len(spec.names) == len(spec.sources)
+    labels = open_labels(dataset).of_episode()
+    seqs = load_sequences(dataset, spec, {3: labels[3]})
+    n = steps_until_impact(dataset, 3)
+    np.testing.assert_allclose(seqs.features_of(0), manual_features(dataset, 3)[:n], atol=1e-6)
+    # The sources in config.json rebuild the same vector from raw columns.
+    raw = dataset.episode_frames(3, list({s["column"] for s in spec.sources}))
+    rebuilt = np.stack([raw[s["column"]][:, s["element"]] + s["offset"] for s in spec.sources], axis=1)
+    np.testing.assert_allclose(rebuilt[:n], seqs.features_of(0), atol=1e-6)
+
+
+def test_split_is_by_episode_deterministic_and_80_20():
+    episodes = np.arange(100, 150)
+    train, val = split_episodes(episodes, seed=7)
+    again_train, again_val = split_episodes(episodes[::-1], seed=7)
+    np.testing.assert_array_equal(train, again_train)
+    np.testing.assert_array_equal(val, again_val)
+    assert len(val) == 10 and len(train) == 40
+    assert set(train).isdisjoint(val) and set(train) | set(val) == set(episodes)
+    assert not np.array_equal(split_episodes(episodes, seed=8)[1], val)
+    with pytest.raises(FalldataError, match="empty"):
+        split_episodes(np.array([4]), seed=0)
+
+
+def test_targets_masking_and_no_mask():
+    labels = np.array([SAFE, SAFE, AMBIGUOUS, AMBIGUOUS, FALLING, EXCLUDED], dtype=np.int8)
+    np.testing.assert_array_equal(targets(labels, True), [0, 0, IGNORE, IGNORE, 1, IGNORE])
+    np.testing.assert_array_equal(targets(labels, False), [0, 0, 1, 1, 1, IGNORE])
+
+
+def test_chunks_cover_every_step_once_with_bounded_padding():
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(5, 40, size=23)
+    offsets = np.r_[0, np.cumsum(lengths)]
+    seqs = Sequences(np.arange(23), offsets, rng.standard_normal((offsets[-1], 3)).astype(np.float32),
+                     np.zeros(offsets[-1], np.int8))
+    y = np.arange(offsets[-1])
+    pieces = chunks(seqs, np.arange(23), y, chunk_steps=100)
+    seen = []
+    for piece in pieces:
+        assert piece.x.shape[0] * piece.x.shape[1] <= 100 or piece.x.shape[1] == 1
+        for j, (p, n) in enumerate(zip(piece.positions, piece.lengths)):
+            np.testing.assert_array_equal(piece.x[:n, j].numpy(), seqs.features_of(p))
+            np.testing.assert_array_equal(piece.y[:n, j].numpy(), y[offsets[p]:offsets[p + 1]])
+            assert (piece.y[n:, j] == IGNORE).all()
+            seen.append(int(p))
+    assert sorted(seen) == list(range(23))
+
+
+def test_normalisation_uses_the_training_split_only(dataset_dir, gru_run):
+    config = json.loads((gru_run / "config.json").read_text())
+    dataset = open_dataset(dataset_dir)
+    train_eps, val_eps = config["split"]["train_episodes"], config["split"]["val_episodes"]
+    valid = [e for e, v in zip(dataset.episodes()["episode_index"], dataset.episodes()["valid"]) if v]
+    expected_train, expected_val = split_episodes(np.asarray(valid), seed=0)
+    assert train_eps == expected_train.tolist() and val_eps == expected_val.tolist()
+
+    def steps(episodes):
+        return np.concatenate([manual_features(dataset, e)[:steps_until_impact(dataset, e)] for e in episodes])
+
+    train_steps = steps(train_eps)
+    mean, std = np.asarray(config["normalization"]["mean"]), np.asarray(config["normalization"]["std"])
+    np.testing.assert_allclose(mean, train_steps.mean(axis=0), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(std, np.where(train_steps.std(axis=0) < 1e-6, 1.0, train_steps.std(axis=0)),
+                               rtol=1e-4, atol=1e-6)
+    everything = np.concatenate([train_steps, steps(val_eps)])
+    assert np.abs(everything.mean(axis=0) - mean).max() > 1e-3      # validation steps would shift it
+
+
+def _auc(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
+    """P(score of a random positive > score of a random negative), ties half."""
+    allscores = np.concatenate([scores_pos, scores_neg])
+    ranks = np.argsort(np.argsort(allscores, kind="stable"), kind="stable").astype(np.float64) + 1
+    # average ranks of ties
+    for value in np.unique(allscores):
+        tie = allscores == value
+        ranks[tie] = ranks[tie].mean()
+    return (ranks[:len(scores_pos)].sum() - len(scores_pos) * (len(scores_pos) + 1) / 2) / (len(scores_pos) * len(scores_neg))
+
+
+def test_trained_gru_separates_falling_from_safe_steps(dataset_dir, gru_run):
+    config, model, normalizer = load_run(gru_run)
+    dataset = open_dataset(dataset_dir)
+    labels = open_labels(dataset).of_episode()
+    seqs = load_sequences(dataset, feature_spec(dataset.manifest),
+                          {e: labels[e] for e in config["split"]["train_episodes"]})
+    probs = np.concatenate(predict(model, normalizer, seqs))
+    falling, safe = probs[seqs.labels == FALLING], probs[seqs.labels == SAFE]
+    assert len(falling) > 20 and len(safe) > 1000
+    assert falling.mean() > safe.mean() + 0.2
+    assert _auc(falling, safe) > 0.9
+    metrics = json.loads((gru_run / "train_metrics.json").read_text())
+    assert metrics["history"]["train_loss"][-1] < metrics["history"]["train_loss"][0]
+    # Masked loss: only safe and falling steps of the training split count.
+    assert metrics["counted_train_steps"] == int(((seqs.labels == SAFE) | (seqs.labels == FALLING)).sum())
+    for name in ("model.pt", "predictor.onnx", "training_curve.png", "config.json"):
+        assert (gru_run / name).stat().st_size > 0
+
+
+@pytest.mark.parametrize("run", ["gru_run", "mlp_run"])
+def test_streamed_onnx_matches_batched_pytorch(run, request, dataset_dir):
+    run_dir = request.getfixturevalue(run)
+    config, model, normalizer = load_run(run_dir)
+    dataset = open_dataset(dataset_dir)
+    episodes = dataset.episodes()
+    falls = [e for e in config["split"]["val_episodes"] if episodes["fell"][e]] or config["split"]["val_episodes"]
+    episode = falls[0]
+    raw = dataset.episode_frames(episode, None)
+    seqs = load_sequences(dataset, feature_spec(dataset.manifest), {episode: np.zeros(len(raw["frame_index"]), np.int8)})
+    batched = predict(model, normalizer, seqs)[0]
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(str(run_dir / "predictor.onnx"), options)
+    inputs = {i.name: i.shape for i in session.get_inputs()}
+    outputs = {o.name: o.shape for o in session.get_outputs()}
+    assert inputs == {"features": ["batch", 63], "hidden": [1, "batch", config["state_size"]]}
+    assert list(outputs) == ["fall_prob", "hidden_out"] and outputs["fall_prob"] == ["batch"]
+    assert config["state_size"] == (64 if run == "gru_run" else 4 * 63)
+    # Raw features, in config.json's order, built from its sources: normalisation is in the graph.
+    features = np.stack([raw[s["column"]][:, s["element"]] + s["offset"] for s in config["feature_sources"]], axis=1)
+    streamed = stream_onnx(session, features.astype(np.float32), config["state_size"])
+    assert len(streamed) == len(raw["frame_index"]) == len(batched) > 100
+    np.testing.assert_allclose(streamed, batched, atol=1e-5, rtol=0)
+
+
+def _prediction(probs, impact, safe_until_fraction=2 / 3, factors=()):
+    probs = np.asarray(probs, dtype=np.float64)
+    t = np.arange(len(probs)) / FPS
+    if impact is None:
+        stable, counted = np.ones(len(probs), bool), np.ones(len(probs), bool)
+    else:
+        stable, counted = t <= safe_until_fraction * impact + 1e-9, t <= impact + 1e-9
+    return EpisodePrediction(0, probs, stable, counted, impact, t, tuple(factors))
+
+
+def test_far_and_lead_time_on_constructed_predictions():
+    recovered = np.zeros(100)
+    recovered[[10, 11, 50]] = 0.9                           # 3 false alarms in 100 stable steps
+    fall_a = np.zeros(160)                                  # T = 3.0 s: stable frames 0..100, impact frame 150
+    fall_a[130:] = 0.8                                      # first alarm at 2.6 s -> LT 0.4 s
+    fall_b = np.zeros(160)
+    fall_b[148:] = 0.7                                      # first alarm 2.96 s -> LT 0.04 s (< 0.1 s)
+    fall_c = np.zeros(160)
+    fall_c[151:] = 0.99                                     # only after impact: missed
+    fall_d = np.zeros(160)
+    fall_d[[20, 140]] = 0.6                                 # false alarm at 0.4 s (stable) -> LT 2.6 s, early
+    preds = [_prediction(recovered, None), _prediction(fall_a, 3.0), _prediction(fall_b, 3.0),
+             _prediction(fall_c, 3.0), _prediction(fall_d, 3.0)]
+    m = compute_metrics(preds, threshold=0.5)
+    assert m["n_safe_steps"] == 100 + 4 * 101
+    assert m["n_false_alarms"] == 4
+    assert m["far"] == pytest.approx(4 / 504)
+    assert m["n_falls"] == 4 and m["n_detected"] == 3
+    assert m["lead_time_mean_s"] == pytest.approx((0.4 + 0.04 + 2.6) / 3)
+    assert m["detected_before_0_1s_share"] == pytest.approx(2 / 4)
+    assert m["missed_share"] == pytest.approx(1 / 4)
+    assert m["early_alarm_share"] == pytest.approx(1 / 4)
+    high = compute_metrics(preds, threshold=0.75)           # fall_b and fall_d drop out
+    assert high["n_false_alarms"] == 3 and high["lead_time_mean_s"] == pytest.approx(0.4)
+    assert high["missed_share"] == pytest.approx(3 / 4)
+
+
+def test_eval_writes_metrics_with_independent_counts(dataset_dir, gru_run):
+    metrics = eval_predictor(gru_run, dataset_dir)
+    written = json.loads((gru_run / "eval" / "metrics.json").read_text())
+    for key in ("far", "lead_time_mean_s", "detected_before_0_1s_share", "missed_share", "threshold",
+                "n_safe_steps", "n_falls", "per_factor", "threshold_sweep", "lead_time_distribution"):
+        assert key in written
+    assert written["far"] == metrics["far"]
+    dataset = open_dataset(dataset_dir)
+    config = json.loads((gru_run / "config.json").read_text())
+    n_safe, n_falls = 0, 0
+    for e in config["split"]["val_episodes"]:
+        row = dataset.episode_row(e)
+        t = np.arange(row["length"]) / FPS
+        if row["fell"]:
+            n_falls += 1
+            n_safe += int((t <= 2 * row["impact_time_s"] / 3 + 1e-9).sum())
+        else:
+            n_safe += row["length"]
+    assert written["n_safe_steps"] == n_safe and written["n_falls"] == n_falls
+    assert 0.0 <= written["far"] <= 1.0
+    csv_rows = (gru_run / "eval" / "threshold_sweep.csv").read_text().strip().splitlines()
+    assert csv_rows[0].startswith("threshold,far,lead_time_mean_s") and len(csv_rows) == len(written["threshold_sweep"]) + 1
+    assert (gru_run / "eval" / "threshold_sweep.png").stat().st_size > 0
+    fars = [r["far"] for r in written["threshold_sweep"]]
+    assert fars == sorted(fars, reverse=True)               # FAR falls as the threshold rises
+
+
+def test_ablation_reproduces_the_table_rows(dataset_dir, tmp_path):
+    table = ablate_predictor(dataset_dir, tmp_path / "ablation", epochs=1, batch_size=16)
+    assert (tmp_path / "ablation" / "ablation.md").read_text() == table
+    body = [line for line in table.splitlines() if line.startswith("| Baseline") or line.startswith("| Fall")]
+    assert len(body) == len(ROWS) == 7
+    summary = json.loads((tmp_path / "ablation" / "ablation.json").read_text())
+    for row, line in zip(summary["rows"], body):
+        metrics = json.loads((tmp_path / "ablation" / row["key"] / "eval" / "metrics.json").read_text())
+        assert metrics["far"] == row["far"] and f"{100 * row['far']:.2f}%" in line
+        assert metrics["safe_until"] == "2T/3"                 # one FAR definition for every row
+    # Unmasked rows train ambiguous steps as falling; label sets with t1 = t2 have none anyway.
+    unmasked = json.loads((tmp_path / "ablation" / "unmasked_gru_2T3" / "config.json").read_text())
+    assert unmasked["mask_ambiguous"] is False and unmasked["labels"]["t1"] == unmasked["labels"]["t2"] == "2T/3"
+
+
+def test_no_mask_trains_ambiguous_steps_as_falling(dataset_dir, tmp_path):
+    train_predictor(dataset_dir, tmp_path / "nomask", mask=False, epochs=1, batch_size=64)
+    metrics = json.loads((tmp_path / "nomask" / "train_metrics.json").read_text())
+    dataset = open_dataset(dataset_dir)
+    config = json.loads((tmp_path / "nomask" / "config.json").read_text())
+    labels = open_labels(dataset).of_episode()
+    train_labels = np.concatenate([labels[e] for e in config["split"]["train_episodes"]])
+    assert metrics["counted_train_steps"] == int((train_labels != EXCLUDED).sum())
+    assert config["ambiguous_steps"] == "trained as falling"
+
+
+def test_bad_input_is_one_clear_error(dataset_dir, gru_run, tmp_path):
+    bare = tmp_path / "bare"
+    shutil.copytree(dataset_dir, bare, ignore=shutil.ignore_patterns("labels"))
+    with pytest.raises(FalldataError, match="no labels"):
+        train_predictor(bare, tmp_path / "r1")
+    with pytest.raises(FalldataError, match="'other' not found"):
+        train_predictor(dataset_dir, tmp_path / "r1", labels="other")
+    with pytest.raises(FalldataError, match="--arch"):
+        train_predictor(dataset_dir, tmp_path / "r1", arch="lstm")
+    with pytest.raises(FalldataError, match="not a predictor run"):
+        eval_predictor(tmp_path, dataset_dir)
+
+    other = tmp_path / "other_features"
+    shutil.copytree(gru_run, other)
+    config = json.loads((other / "config.json").read_text())
+    config["feature_names"] = config["feature_names"][:-1]
+    config["n_features"] = 62
+    (other / "config.json").write_text(json.dumps(config))
+    with pytest.raises(FalldataError, match="another feature set"):
+        eval_predictor(other, dataset_dir)
+
+    corrupted = tmp_path / "corrupted"
+    shutil.copytree(dataset_dir, corrupted)
+    shard = sorted((corrupted / "data").rglob("*.parquet"))[0]
+    payload = bytearray(shard.read_bytes())
+    payload[len(payload) // 3: len(payload) // 3 + 4096] = b"\xff" * 4096
+    payload[-8:-4] = b"\xff\xff\xff\x7f"                          # and the footer length
+    shard.write_bytes(bytes(payload))
+    with pytest.raises(FalldataError, match="corrupted shard"):
+        train_predictor(corrupted, tmp_path / "r2", epochs=1)
+    with pytest.raises(FalldataError, match="another dataset"):
+        eval_predictor(gru_run, _relabelled_other_dataset(tmp_path, dataset_dir))
+
+
+def _relabelled_other_dataset(tmp_path, dataset_dir):
+    other = tmp_path / "renamed"
+    shutil.copytree(dataset_dir, other)
+    manifest_path = other / "meta" / "falldata.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["config_hash"] = "0000000000000000"
+    manifest_path.write_text(json.dumps(manifest))
+    return other
