@@ -1,0 +1,272 @@
+"""Throughput of fall generation, side by side with bare MuJoCo, in one run on one model.
+
+    python bench/generate.py [--episodes N] [--envs E] [--seed S] [--skip-generate]
+
+(a) the lockstep simulator alone (`FallSimulator`, 1 process), run shard by shard as
+    `falldata generate` runs it (one `run()` per `episodes_per_shard` specs), and as one
+    `run()` over all N specs (slots refilled as episodes end);
+(b) a bare `mujoco.mj_step` loop on the same instrumented model (`build_robot`), from
+    comparable states: the physics states (a) recorded, each restored with mj_setState and
+    stepped SUBSTEPS times, on one model carrying each episode's trip geometry and dynamics
+    mismatch from their onset (only the mj_step calls are timed);
+    and the ratio (a) / (b), the target being >= 0.8;
+(c) the whole `generate` pipeline (simulation, Parquet shards, metadata) with 1 and 2 workers,
+    each run in a fresh process: episodes/s and sim steps/s of an N-episode run, the steady
+    rate (from the N/2- and N-episode runs, so that start-up cancels) and the scaling factor;
+(d) the extrapolated wall time of a paper-scale run (81,920 trajectories) on 2 cores, at the
+    steady 2-worker rate;
+(e) bytes per recorded step on disk (the Parquet files of the N-episode 1-worker dataset / its
+    frames).
+
+Steps/s are given per wall second and per CPU second of this process (the CPU figure is
+what one core does, and is less disturbed by other load on the machine). The default run
+(N = 128) takes about 2 minutes on 2 idle cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import inspect
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from falldata.config import GenerateConfig  # noqa: E402
+from falldata.episode import sample_episode  # noqa: E402
+from falldata.factors.cooccurrence import load_table  # noqa: E402
+from falldata.factors.dynamics_mismatch import apply_dynamics_mismatch  # noqa: E402
+from falldata.factors.foot_trip import apply_trip_geometry  # noqa: E402
+from falldata.features import PHYSICS_STATE_SPEC  # noqa: E402
+from falldata.nominal import CONTROL_DT_S, NominalPolicy  # noqa: E402
+from falldata.robot import SUBSTEPS, build_robot  # noqa: E402
+from falldata.simulator import MUTABLE_MODEL_FIELDS, FallSimulator  # noqa: E402
+
+PAPER_TRAJECTORIES = 81_920
+TARGET_RATIO = 0.8
+
+
+class Clock:
+    """Wall and CPU seconds of this process since construction."""
+
+    def __init__(self):
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+
+    def stop(self) -> tuple[float, float]:
+        return time.perf_counter() - self.wall, time.process_time() - self.cpu
+
+
+def simulate(robot, policy, config, specs, n_envs: int, per_shard: int | None):
+    """(results, wall s, CPU s): `specs` on one FallSimulator, `per_shard` specs per run() (None: one run)."""
+    sim = FallSimulator(robot, policy, config, n_envs)
+    chunks = [specs] if per_shard is None else [specs[i:i + per_shard] for i in range(0, len(specs), per_shard)]
+    results = []
+    clock = Clock()
+    for chunk in chunks:
+        results += sim.run(chunk)
+    wall, cpu = clock.stop()
+    return results, wall, cpu
+
+
+def bare_replay(robot, results) -> tuple[int, float, float]:
+    """(sim steps, wall s, CPU s) of mj_step alone, replaying the recorded states of `results`."""
+    model = copy.deepcopy(robot.model)
+    data = mujoco.MjData(model)
+    pristine = {name: getattr(robot.model, name).copy() for name in MUTABLE_MODEL_FIELDS}
+    step = mujoco.mj_step
+    n, wall, cpu = 0, 0.0, 0.0
+    for res in results:
+        for name, value in pristine.items():
+            getattr(model, name)[:] = value
+        params = {d.name: d.params for d in res.spec.factors}
+        changes = []          # (onset step, apply) for the factors that edit the model
+        onset = res.factor_onsets_s.get("dynamics_mismatch")
+        if onset is not None:
+            changes.append((onset, lambda: apply_dynamics_mismatch(robot, model, params["dynamics_mismatch"])))
+        onset = res.factor_onsets_s.get("foot_trip")
+        if onset is not None and "foot_trip" in res.realized:
+            geometry = res.realized["foot_trip"]["geometry"]
+            changes.append((onset, lambda g=geometry: apply_trip_geometry(robot, model, g)))
+        changes = [(int(round(t / CONTROL_DT_S)), apply) for t, apply in changes]
+        for k, state in enumerate(res.frames["physics_state"]):
+            for at, apply in changes:
+                if at == k:
+                    apply()
+            mujoco.mj_setState(model, data, state, PHYSICS_STATE_SPEC)
+            w0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(SUBSTEPS):
+                step(model, data)
+            wall += time.perf_counter() - w0
+            cpu += time.process_time() - c0
+            n += SUBSTEPS
+    return n, wall, cpu
+
+
+def run_generate(out_dir: Path, episodes: int, workers: int, seed: int):
+    """The whole pipeline, `falldata.generate.generate_dataset`, in a fresh Python process (so
+    that no run inherits another's warm state); None if it is missing."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--_child", str(out_dir), str(episodes), str(workers), str(seed)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode == 3:
+        return None
+    if done.returncode != 0:
+        raise RuntimeError(f"generate ({episodes} episodes, {workers} workers) failed:\n{done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _child(out_dir: str, episodes: int, workers: int, seed: int) -> int:
+    try:
+        from falldata.generate import generate_dataset
+    except ImportError:
+        return 3
+    wanted = {"episodes": episodes, "workers": workers, "seed": seed, "progress": False}
+    accepted = inspect.signature(generate_dataset).parameters
+    clock = Clock()
+    summary = generate_dataset(Path(out_dir), **{k: v for k, v in wanted.items() if k in accepted})
+    wall, _ = clock.stop()
+    print(json.dumps({"call_s": wall, "elapsed_s": getattr(summary, "elapsed_s", wall),
+                      "frames": getattr(summary, "frames", None), "episodes": getattr(summary, "new_episodes", episodes)}))
+    return 0
+
+
+def parquet_bytes(root: Path) -> tuple[int, int]:
+    """(bytes of the frame Parquet files under data/, bytes of the whole dataset directory)."""
+    data = sum(p.stat().st_size for p in (root / "data").rglob("*.parquet")) if (root / "data").exists() else 0
+    total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+    return data, total
+
+
+def fmt_rate(x: float) -> str:
+    return f"{x:,.0f}"
+
+
+def print_table(rows: list[tuple[str, str, str]], title: str) -> None:
+    try:
+        from rich.console import Console
+        from rich.table import Table
+    except ImportError:
+        width = max(len(r[0]) for r in rows)
+        print(title)
+        for a, b, c in rows:
+            print(f"  {a:<{width}}  {b:>22}  {c}")
+        return
+    table = Table(title=title, show_lines=False)
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    table.add_column("notes")
+    for row in rows:
+        table.add_row(*row)
+    Console(width=140).print(table)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--_child"]:
+        out_dir, episodes, workers, seed = argv[1:5]
+        return _child(out_dir, int(episodes), int(workers), int(seed))
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=128, help="episodes per measurement (default 128)")
+    parser.add_argument("--envs", type=int, default=16, help="lockstep envs of the simulator (default 16)")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--skip-generate", action="store_true", help="skip (c)-(e), the dataset runs")
+    args = parser.parse_args(argv)
+    n = args.episodes
+    load_start = os.getloadavg()[0]
+
+    print(f"building the model and policy; {n} episodes, {args.envs} envs ...", flush=True)
+    policy = NominalPolicy()
+    robot = build_robot(policy.contract)
+    table = load_table()
+    config = GenerateConfig(seed=args.seed)
+    specs = [sample_episode(config, table, policy.contract.command_ranges, i) for i in range(n)]
+    rows: list[tuple[str, str, str]] = []
+
+    # (a) the simulator alone, as generate runs it (one run() per shard) and with refilled slots.
+    shard = config.episodes_per_shard
+    results, wall, cpu = simulate(robot, policy, config, specs, min(args.envs, shard), shard)
+    steps = sum(r.length for r in results) * SUBSTEPS
+    a_wall, a_cpu = steps / wall, steps / cpu
+    falls = sum(r.fell for r in results)
+    rows.append(("(a) FallSimulator, run() per shard", f"{fmt_rate(a_wall)} steps/s",
+                 f"CPU {fmt_rate(a_cpu)}/s; {n} eps ({falls} falls), {steps:,} sim steps, {wall:.1f} s, "
+                 f"{n / wall:.2f} eps/s, {min(args.envs, shard)} envs, {shard} eps per run()"))
+    _, wall2, cpu2 = simulate(robot, policy, config, specs, args.envs, None)
+    rows.append(("(a') FallSimulator, one run(), refilled", f"{fmt_rate(steps / wall2)} steps/s",
+                 f"CPU {fmt_rate(steps / cpu2)}/s; {args.envs} envs"))
+    print("(a) done", flush=True)
+
+    # (b) bare mj_step on the recorded states.
+    b_steps, b_wall, b_cpu = bare_replay(robot, results)
+    bw, bc = b_steps / b_wall, b_steps / b_cpu
+    rows.append(("(b) bare mj_step, recorded states", f"{fmt_rate(bw)} steps/s",
+                 f"CPU {fmt_rate(bc)}/s; one model + data, each episode's trip geometry / dynamics"))
+    ratio_wall, ratio_cpu = a_wall / bw, a_cpu / bc
+    verdict = "meets" if min(ratio_wall, ratio_cpu) >= TARGET_RATIO else "below"
+    rows.append(("(a)/(b) ratio", f"{ratio_wall:.2f}",
+                 f"CPU {ratio_cpu:.2f}; (a') CPU {(steps / cpu2) / bc:.2f}; target >= {TARGET_RATIO} ({verdict})"))
+    print("(b) done", flush=True)
+    del results
+
+    # (c)-(e) the whole pipeline, each run in a fresh process: N/2 and N episodes with 1 and 2
+    # workers; the difference of the two runs is the steady rate (start-up cancels out).
+    if not args.skip_generate:
+        half = max(n // 2, 1)
+        with tempfile.TemporaryDirectory(prefix="falldata-bench-") as tmp:
+            runs: dict = {}
+            for workers in (1, 2):
+                for count in (half, n):
+                    runs[workers, count] = run_generate(Path(tmp) / f"w{workers}-{count}", count, workers, args.seed)
+                    if runs[workers, count] is None:
+                        break
+                    print(f"(c) {count} episodes, {workers} worker(s) done", flush=True)
+            if any(r is None for r in runs.values()):
+                # TODO: time falldata.generate.generate_dataset here once it exists.
+                rows.append(("(c) generate", "n/a", "falldata.generate.generate_dataset not importable"))
+            else:
+                steady = {}
+                for workers in (1, 2):
+                    small, full = runs[workers, half], runs[workers, n]
+                    whole = full["episodes"] / full["call_s"]
+                    extra = full["episodes"] - small["episodes"]
+                    rate = extra / max(full["call_s"] - small["call_s"], 1e-9)
+                    # No worker outruns the simulator alone (a): a faster "steady" rate is noise.
+                    if not 0 < rate <= 1.15 * workers * n / wall:
+                        steady[workers], note = whole, "steady rate unmeasurable (noise), whole run used"
+                    else:
+                        steady[workers] = rate
+                        note = f"steady {rate:.2f} eps/s (~{max(full['call_s'] - full['episodes'] / rate, 0.0):.1f} s start-up)"
+                    rows.append((f"(c) generate, {workers} worker{'s' if workers > 1 else ''}", f"{whole:.2f} eps/s",
+                                 f"{fmt_rate((full['frames'] or 0) * SUBSTEPS / full['call_s'])} sim steps/s; "
+                                 f"{full['episodes']} eps in {full['call_s']:.1f} s; {note}"))
+                scaling = steady[2] / steady[1]
+                raw = (runs[2, n]["episodes"] / runs[2, n]["call_s"]) / (runs[1, n]["episodes"] / runs[1, n]["call_s"])
+                rows.append(("(c) scaling 2 vs 1 worker", f"{scaling:.2f}x",
+                             f"steady rates ({raw:.2f}x for the {n}-episode runs); ideal 2.00x on 2 cores"))
+                hours = PAPER_TRAJECTORIES / steady[2] / 3600
+                rows.append((f"(d) {PAPER_TRAJECTORIES:,} trajectories, 2 cores", f"{hours:.1f} h",
+                             f"{PAPER_TRAJECTORIES:,} eps / {steady[2]:.2f} eps/s (c, 2 workers, steady)"))
+                data_bytes, total_bytes = parquet_bytes(Path(tmp) / f"w1-{n}")
+                frames = runs[1, n]["frames"] or 0
+                if frames:
+                    rows.append(("(e) bytes per recorded step", f"{data_bytes / frames:,.0f} B",
+                                 f"data/*.parquet; {total_bytes / frames:,.0f} B with metadata; {frames:,} frames"))
+
+    load_end = os.getloadavg()[0]
+    rows.append(("machine load (1 min avg)", f"{load_start:.1f} / {load_end:.1f}",
+                 "at start / end; above ~0.5 other processes shared the cores: treat rates as lower bounds"))
+    print_table(rows, f"falldata generation throughput ({robot.model.nbody} bodies, nsensordata "
+                      f"{robot.model.nsensordata}, dt {robot.model.opt.timestep * 1e3:.0f} ms x {SUBSTEPS})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
