@@ -232,28 +232,33 @@ def main(argv=None) -> int:
                 # TODO: time falldata.generate.generate_dataset here once it exists.
                 rows.append(("(c) generate", "n/a", "falldata.generate.generate_dataset not importable"))
             else:
-                steady = {}
+                whole, marginal = {}, {}
                 for workers in (1, 2):
                     small, full = runs[workers, half], runs[workers, n]
-                    whole = full["episodes"] / full["call_s"]
-                    extra = full["episodes"] - small["episodes"]
-                    rate = extra / max(full["call_s"] - small["call_s"], 1e-9)
-                    # No worker outruns the simulator alone (a): a faster "steady" rate is noise.
-                    if not 0 < rate <= 1.15 * workers * n / wall:
-                        steady[workers], note = whole, "steady rate unmeasurable (noise), whole run used"
-                    else:
-                        steady[workers] = rate
-                        note = f"steady {rate:.2f} eps/s (~{max(full['call_s'] - full['episodes'] / rate, 0.0):.1f} s start-up)"
-                    rows.append((f"(c) generate, {workers} worker{'s' if workers > 1 else ''}", f"{whole:.2f} eps/s",
+                    whole[workers] = full["episodes"] / full["call_s"]
+                    marginal[workers] = (full["episodes"] - small["episodes"]) / max(full["call_s"] - small["call_s"], 1e-9)
+                # The steady rate needs runs of a few shards per worker, and no worker outruns the
+                # simulator alone (a): otherwise it is noise, and the whole runs are compared.
+                use_steady = half >= 2 * shard and all(
+                    0 < marginal[w] <= 1.15 * w * n / wall for w in (1, 2))
+                steady = marginal if use_steady else whole
+                for workers in (1, 2):
+                    full = runs[workers, n]
+                    note = (f"steady {marginal[workers]:.2f} eps/s "
+                            f"(~{max(full['call_s'] - full['episodes'] / marginal[workers], 0.0):.1f} s start-up)"
+                            if use_steady else "start-up included")
+                    rows.append((f"(c) generate, {workers} worker{'s' if workers > 1 else ''}", f"{whole[workers]:.2f} eps/s",
                                  f"{fmt_rate((full['frames'] or 0) * SUBSTEPS / full['call_s'])} sim steps/s; "
                                  f"{full['episodes']} eps in {full['call_s']:.1f} s; {note}"))
                 scaling = steady[2] / steady[1]
-                raw = (runs[2, n]["episodes"] / runs[2, n]["call_s"]) / (runs[1, n]["episodes"] / runs[1, n]["call_s"])
                 rows.append(("(c) scaling 2 vs 1 worker", f"{scaling:.2f}x",
-                             f"steady rates ({raw:.2f}x for the {n}-episode runs); ideal 2.00x on 2 cores"))
+                             ("steady rates" if use_steady else f"{n}-episode runs, start-up included "
+                              "(steady rate not measurable: use more episodes or an idle machine)")
+                             + f"; whole runs {whole[2] / whole[1]:.2f}x; ideal 2.00x on 2 cores"))
                 hours = PAPER_TRAJECTORIES / steady[2] / 3600
                 rows.append((f"(d) {PAPER_TRAJECTORIES:,} trajectories, 2 cores", f"{hours:.1f} h",
-                             f"{PAPER_TRAJECTORIES:,} eps / {steady[2]:.2f} eps/s (c, 2 workers, steady)"))
+                             f"{PAPER_TRAJECTORIES:,} eps / {steady[2]:.2f} eps/s (c, 2 workers, "
+                             f"{'steady' if use_steady else 'start-up included'})"))
                 data_bytes, total_bytes = parquet_bytes(Path(tmp) / f"w1-{n}")
                 frames = runs[1, n]["frames"] or 0
                 if frames:

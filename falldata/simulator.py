@@ -207,7 +207,9 @@ class _Env:
     @property
     def model(self) -> mujoco.MjModel:
         """This env's own model copy (factors edit it). Once read from outside, the env always
-        steps on it, so that edits made through it take effect."""
+        steps on it, so that edits made through it take effect. (Factors reach it as `ctx.model`;
+        what they change in `on_onset` is seen by comparing MUTABLE_MODEL_FIELDS with the pristine
+        values, so factors must change nothing else: those fields are all that `start` restores.)"""
         self._model_exposed = True
         self._step_model = self._model
         return self._model
