@@ -149,6 +149,76 @@ def validate(
 
 
 @app.command()
+def label(
+    dataset: Path = typer.Argument(..., help="Dataset directory."),
+    t1: str = typer.Option("2T/3", "--t1", help="End of the safe phase: a fraction of T (2T/3, 0.5T) or T-SECONDS."),
+    t2: str = typer.Option("T-0.1", "--t2", help="Start of the falling phase, same forms (T-0.1 = 100 ms before impact)."),
+    name: str = typer.Option("default", "--name", help="Label set name, stored in DATASET/labels/NAME/."),
+) -> None:
+    """Segment each falling episode into safe (t <= t1), ambiguous, falling (t > t2); T = impact time."""
+    from falldata.labels import label_dataset
+
+    summary = _run(label_dataset, dataset, t1, t2, name)
+    counts = ", ".join(f"{k} {v}" for k, v in summary.counts.items())
+    typer.echo(f"label set {summary.name!r} (t1={summary.t1}, t2={summary.t2}) -> {summary.path}\n  steps: {counts}")
+
+
+@app.command("train-predictor")
+def train_predictor_cmd(
+    dataset: Path = typer.Argument(..., help="Dataset directory (labelled with falldata label)."),
+    out: Path = typer.Option(..., "--out", help="Run directory to write."),
+    labels: str = typer.Option("default", "--labels", help="Label set name."),
+    arch: str = typer.Option("gru", "--arch", help="gru (1 layer, 64 units) or mlp (5-frame window baseline)."),
+    mask: bool = typer.Option(True, "--mask/--no-mask", help="Mask ambiguous steps out of the loss (paper default)."),
+    epochs: int = typer.Option(5, "--epochs", help="Training epochs."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the 80/20 episode split and initialisation."),
+    batch_size: int = typer.Option(4096, "--batch-size", help="Sequences per batch."),
+) -> None:
+    """Train the GRU fall predictor (Adam 1e-3, weight decay 1e-4) and export predictor.onnx."""
+    from predictor.train import train_predictor
+
+    summary = _run(train_predictor, dataset, out, labels=labels, arch=arch, mask=mask, epochs=epochs, seed=seed,
+                   batch_size=batch_size, log=typer.echo)
+    typer.echo(f"{summary.run_dir}: {summary.arch}, {summary.train_episodes} train / {summary.val_episodes} val "
+               f"episodes, val loss {summary.val_loss:.4f}, {summary.sequences_per_s:.0f} sequences/s, "
+               f"{summary.elapsed_s:.1f} s")
+
+
+@app.command("eval-predictor")
+def eval_predictor_cmd(
+    run_dir: Path = typer.Argument(..., help="Predictor run directory."),
+    dataset: Path = typer.Argument(..., help="Dataset directory."),
+    split: str = typer.Option("val", "--split", help="val (the run's validation episodes), train, or all."),
+    threshold: float = typer.Option(0.5, "--threshold", help="Alarm threshold on fall_prob, in (0, 1]."),
+) -> None:
+    """FAR (false alarms on safe steps), lead time before impact, misses, per factor, threshold sweep."""
+    from predictor.evaluate import eval_predictor
+
+    metrics = _run(eval_predictor, run_dir, dataset, split=split, threshold=threshold)
+    lead = metrics.get("lead_time_mean_s")
+    typer.echo(
+        f"FAR {100 * metrics['far']:.3f}% over {metrics['n_safe_steps']} safe steps; lead time "
+        f"{'n/a' if lead is None else f'{lead:.3f} s'} over {metrics['n_falls']} falls; detected >= 0.1 s before "
+        f"impact {100 * metrics['detected_before_0_1s_share']:.1f}%, missed {100 * metrics['missed_share']:.1f}%\n"
+        f"wrote {Path(run_dir) / 'eval'}"
+    )
+
+
+@app.command("ablate-predictor")
+def ablate_predictor_cmd(
+    dataset: Path = typer.Argument(..., help="Dataset directory."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default: DATASET/ablation)."),
+    epochs: int = typer.Option(5, "--epochs", help="Training epochs per row."),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """The paper's predictor ablation (MLP vs GRU, masked vs unmasked, t2 choices) as a Markdown table."""
+    from predictor.ablate import ablate_predictor
+
+    table = _run(ablate_predictor, dataset, out, epochs=epochs, seed=seed, log=typer.echo)
+    typer.echo(table)
+
+
+@app.command()
 def view(
     source: Path = typer.Argument(..., help="An episode .mcap file, or a dataset directory with --episode."),
     episode: Optional[int] = typer.Option(None, "--episode", help="Episode index (when SOURCE is a dataset)."),
