@@ -57,8 +57,7 @@ def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
     policy, robot = _WORKER["policy"], _WORKER["robot"]
     results = []
     for row in rows:
-        model = episode_model(robot, row["factors_json"], row["time_s"]) if row["factors_json"] != "[]" else None
-        model = model if model is not None else robot.model
+        model = episode_model(robot, row["factors_json"], row["time_s"])
         data = restore_step(model, row["physics_state"])
         nominal_input = row["nominal_policy_input"][None] if row["has_nominal_input"] else None
         controller = _controller(controller_name, policy, nominal_input)

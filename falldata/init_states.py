@@ -36,7 +36,7 @@ from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.features import PHYSICS_STATE_SPEC
 from falldata.nominal import CONTROL_DT_S, NominalPolicy
-from falldata.replay import episode_model, restore_step
+from falldata.replay import episode_model, model_edits, restore_step
 from falldata.robot import RobotModel, build_robot
 from falldata.simulator import projected_gravity, roll_pitch
 
@@ -324,19 +324,21 @@ def sample_init(
     kept: list[Candidate] = []
     rejected = {REJECT_PENETRATION: 0, REJECT_SELF_COLLISION: 0}
     offered = 0
-    models: dict[tuple[str, float], mujoco.MjModel] = {}
+    models: dict[tuple[str, int], mujoco.MjModel] = {}
     for candidate in candidates:
         offered += 1
-        key = (candidate.factors_json, candidate.provenance["time_s"])
-        model = robot.model if candidate.factors_json == "[]" else models.setdefault(
-            key, episode_model(robot, candidate.factors_json, candidate.provenance["time_s"]))
+        time_s = candidate.provenance["time_s"]
+        key = (candidate.factors_json, len(model_edits(candidate.factors_json, time_s)))
+        if key not in models:
+            models[key] = episode_model(robot, candidate.factors_json, time_s)
+        model = models[key]
         data = restore_step(model, candidate.physics_state)
         reason = rejection_reason(model, data, adjacent, validity)
         if reason is None:
             kept.append(candidate)
         else:
             rejected[reason] += 1
-        if len(models) > 64:
+        if len(models) > 16:
             models.clear()
     if not kept:
         raise FalldataError(f"no valid initial state among {offered} offered ({rejected})")

@@ -20,13 +20,27 @@ from falldata.features import PHYSICS_STATE_SPEC
 from falldata.robot import RobotModel
 
 
+MODEL_EDITING_FACTORS = ("foot_trip", "dynamics_mismatch")
+
+
+def model_edits(factors_json: str, time_s: float) -> list[dict]:
+    """The recorded factors that had edited the model by `time_s` (onset <= time_s)."""
+    return [
+        f for f in json.loads(factors_json)
+        if f["name"] in MODEL_EDITING_FACTORS and f.get("onset_s") is not None and f["onset_s"] <= time_s + 1e-9
+    ]
+
+
 def episode_model(robot: RobotModel, factors_json: str, time_s: float) -> mujoco.MjModel:
-    """A copy of the robot's model with the edits of every factor whose onset was <= time_s."""
+    """The robot's model with the edits of every factor whose onset was <= time_s.
+
+    The robot's own model when nothing was edited (no copy), else a copy.
+    """
+    edits = model_edits(factors_json, time_s)
+    if not edits:
+        return robot.model
     model = copy.deepcopy(robot.model)
-    for factor in json.loads(factors_json):
-        onset = factor.get("onset_s")
-        if onset is None or onset > time_s + 1e-9:
-            continue
+    for factor in edits:
         if factor["name"] == "foot_trip" and factor.get("realized"):
             apply_trip_geometry(robot, model, factor["realized"]["geometry"])
         elif factor["name"] == "dynamics_mismatch":
