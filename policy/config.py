@@ -1,0 +1,142 @@
+"""Typed configuration of the protective-policy environment, reward and training.
+
+Units are SI unless a field name says otherwise. Defaults follow the paper (SafeFall,
+Table "Domain randomization and observation noise", "Training and Implementation Details").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+POLICY_DIR = Path(__file__).resolve().parent
+
+
+@dataclass(frozen=True)
+class RandomizationConfig:
+    """Physical parameters resampled per env at every episode reset (paper table)."""
+
+    enabled: bool = True
+    friction: tuple[float, float] = (0.3, 1.0)              # U: sliding friction of every robot geom and pair
+    #: U: coefficient of restitution e. MuJoCo contacts have no restitution coefficient; e is
+    #: mapped to the contact spring-damper's damping ratio (solref[1]) through the linear
+    #: oscillator's e = exp(-zeta*pi/sqrt(1-zeta^2)), i.e. zeta = -ln e / sqrt(pi^2 + ln^2 e)
+    #: (e = 0 -> zeta = 1, MuJoCo's default critical damping; e = 0.5 -> zeta = 0.215).
+    restitution: tuple[float, float] = (0.0, 0.5)
+    base_mass_offset_kg: tuple[float, float] = (-1.0, 3.0)  # U: added to the pelvis mass
+    base_com_offset_xy_m: float = 0.05                      # U(-x, x): pelvis CoM, x and y
+    base_com_offset_z_m: float = 0.01                       # U(-x, x): pelvis CoM, z
+    joint_stiffness_scale: tuple[float, float] = (0.7, 1.5)  # log-U: per-joint PD kp scale
+    joint_damping_scale: tuple[float, float] = (0.5, 3.0)    # log-U: per-joint PD kd scale
+    joint_limit_std_rad: float = 0.02                        # N(0, x): added to each joint range bound
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Uniform observation noise U(-x, x) on the actor's inputs (paper table)."""
+
+    enabled: bool = True
+    quat: float = 0.05                # per root-quaternion component, renormalised; feeds roll/pitch and gravity
+    joint_pos_rad: float = 0.01
+    joint_vel_rad_s: float = 1.5
+    ang_vel_rad_s: float = 0.2
+    gravity: float = 0.05             # on top of the noisy quaternion's projected gravity
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weight per reward term (policy/rewards.py REWARD_TERMS); every term is a penalty >= 0.
+
+    Normalisation: forces enter in kN and torque ratios are dimensionless, so with these
+    weights a robot landing flat on its torso (a few kN on 0.5-weighted links) costs O(1)
+    per control step, a head or hand strike (w_s = 1000) O(100-1000): the paper's
+    vulnerability ordering, kept, at magnitudes PPO's value function can follow.
+    """
+
+    contact: float = -0.1           # w_c
+    joint: float = -0.05            # w_j, per kN beyond threshold, summed over joints
+    torque: float = -0.1            # w_e, per unit of torque ratio beyond 1, summed over joints
+    joint_limit: float = -1.0       # per rad beyond the soft position limits, summed
+    joint_vel: float = -1e-4        # per (rad/s)^2, summed
+    joint_acc: float = -1e-7        # per (rad/s^2)^2, summed
+    action_rate: float = -0.01      # per (action unit)^2, summed
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    weights: RewardWeights = field(default_factory=RewardWeights)
+    contact_alpha: float = 0.3                     # paper: alpha, weight of the peak link
+    force_unit_n: float = 1000.0                   # forces are penalised in kN
+    #: f_joint threshold per link (N). The G1's per-joint mechanical load ratings are not
+    #: public; one threshold for every joint stands in, ~5x the robot's weight (35 kg * g).
+    joint_force_threshold_n: float = 1700.0
+    soft_limit_fraction: float = 0.95              # joint_limit penalises beyond this share of the range
+    #: The step reward is clipped below at -clip_per_step: a solver artifact (a one-step
+    #: force spike of many kN) must not swamp the value function's scale.
+    clip_per_step: float = 200.0
+    vulnerability_file: Path = POLICY_DIR / "vulnerability.toml"
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    stage: int = 1                                  # 1: capsule colliders, 2: full meshes
+    num_envs: int = 64
+    episode_steps: int = 40                         # paper: fixed episode length (50 Hz)
+    action_scale: float = 0.25                      # target = default + scale * action (rad)
+    #: Share of episodes whose initial observation history is the init state's stored
+    #: frames (real pre-switch frames for dataset states); the rest fill the history with
+    #: the switch frame, as falldata.controllers.OnnxController does at deployment.
+    stored_history_prob: float = 0.5
+    threads: int = 2                                # worker threads stepping env chunks (mj_step drops the GIL)
+    seed: int = 0
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """rsl_rl PPO + asymmetric MLP actor-critic (paper: 3-layer MLPs, Adam 1e-3, adaptive)."""
+
+    actor_hidden: tuple[int, ...] = (256, 128, 64)
+    critic_hidden: tuple[int, ...] = (256, 128, 64)
+    activation: str = "elu"
+    init_std: float = 1.0
+    learning_rate: float = 1e-3
+    schedule: str = "adaptive"
+    desired_kl: float = 0.01
+    num_learning_epochs: int = 5
+    num_mini_batches: int = 4
+    clip_param: float = 0.2
+    gamma: float = 0.99
+    lam: float = 0.95
+    entropy_coef: float = 0.005
+    value_loss_coef: float = 1.0
+    max_grad_norm: float = 1.0
+    save_interval: int = 25
+
+    def train_cfg(self, num_steps_per_env: int, run_name: str = "") -> dict:
+        """The rsl_rl OnPolicyRunner dict: actor reads obs group "policy", critic "critic"."""
+        return {
+            "num_steps_per_env": num_steps_per_env,
+            "save_interval": self.save_interval,
+            "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
+            "logger": "tensorboard",
+            "run_name": run_name,
+            "algorithm": {
+                "class_name": "PPO", "learning_rate": self.learning_rate, "schedule": self.schedule,
+                "desired_kl": self.desired_kl, "num_learning_epochs": self.num_learning_epochs,
+                "num_mini_batches": self.num_mini_batches, "clip_param": self.clip_param, "gamma": self.gamma,
+                "lam": self.lam, "entropy_coef": self.entropy_coef, "value_loss_coef": self.value_loss_coef,
+                "max_grad_norm": self.max_grad_norm, "use_clipped_value_loss": True,
+            },
+            "actor": {
+                "class_name": "MLPModel", "hidden_dims": list(self.actor_hidden), "activation": self.activation,
+                "obs_normalization": True,
+                "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": self.init_std},
+            },
+            "critic": {
+                "class_name": "MLPModel", "hidden_dims": list(self.critic_hidden), "activation": self.activation,
+                "obs_normalization": True,
+            },
+        }

@@ -1,0 +1,229 @@
+"""FallEnv: N MuJoCo protective episodes stepped in lockstep, as an rsl_rl VecEnv.
+
+One MjModel copy per env (domain randomisation edits it). A control step is 50 Hz: the
+action (29) becomes joint position targets target = q_default + action_scale * a with a
+bounded so that every target lies inside the joint's position range (the same bound is
+inside the exported ONNX graph, see policy/export.py), then 4 sim steps of 5 ms with the
+robot's torque PD (200 Hz). Episodes are the paper's fixed 40 control steps from an
+init state; the episode end is terminal (the fall is over: no bootstrap). Envs are
+stepped in a Python loop, split over `threads` worker threads (mj_step releases the GIL).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from falldata.controllers import (
+    PROTECTIVE_ACTION_DIM, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, actuator_ids, default_joint_pos, nominal_gains,
+)
+from falldata.damage import DamageLayout
+from falldata.errors import FalldataError
+from falldata.factors.dynamics_mismatch import apply_dynamics_mismatch
+from falldata.factors.foot_trip import apply_trip_geometry
+from falldata.features import PHYSICS_STATE_SPEC
+from falldata.nominal import ACTION_CLIP, CONTROL_DT_S
+from falldata.robot import ROOT_BODY, SUBSTEPS, RobotModel
+from policy.config import EnvConfig
+from policy.init_sets import InitPool
+from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, noisy_frame
+from policy.randomization import apply_randomization, sample_randomization
+from policy.rewards import (
+    REWARD_TERMS, ControlSample, impact_penalties, measure_substep, regulation_penalties, reward_spec, weight_vector,
+)
+from policy.vulnerability import contact_parts
+
+#: Model fields that factor edits or domain randomisation write; restored at every reset.
+MODEL_FIELDS = (
+    "geom_pos", "geom_size", "geom_quat", "geom_aabb", "geom_rbound", "geom_contype", "geom_conaffinity",
+    "hfield_data", "actuator_gainprm", "actuator_biasprm", "body_ipos", "body_mass", "geom_friction",
+    "geom_solref", "pair_friction", "pair_solref", "jnt_range",
+)
+N_IMPACT = 3
+
+
+def action_bounds(robot: RobotModel, default_q: np.ndarray, action_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """[J] bounds on the action such that default + scale * a stays within the joint range."""
+    low = np.maximum((robot.joint_range[:, 0] - default_q) / action_scale, -ACTION_CLIP)
+    high = np.minimum((robot.joint_range[:, 1] - default_q) / action_scale, ACTION_CLIP)
+    return low, high
+
+
+def apply_factor_edits(robot: RobotModel, model: mujoco.MjModel, factors_json: str, time_s: float) -> None:
+    """falldata.replay.episode_model's edits, in place (the model's pristine fields restored before)."""
+    for factor in json.loads(factors_json):
+        onset = factor.get("onset_s")
+        if onset is None or onset > time_s + 1e-9:
+            continue
+        if factor["name"] == "foot_trip" and factor.get("realized"):
+            apply_trip_geometry(robot, model, factor["realized"]["geometry"])
+        elif factor["name"] == "dynamics_mismatch":
+            apply_dynamics_mismatch(robot, model, factor["params"])
+
+
+class FallEnv:
+    """rsl_rl.env.VecEnv protocol (duck-typed: num_envs, num_actions, max_episode_length,
+    episode_length_buf, device, cfg, get_observations, step)."""
+
+    def __init__(self, config: EnvConfig, pool: InitPool, robot: RobotModel):
+        if len(pool) == 0:
+            raise FalldataError("the init-state pool is empty")
+        if robot.n_joints != PROTECTIVE_ACTION_DIM:
+            raise FalldataError(f"the protective policy drives {PROTECTIVE_ACTION_DIM} joints, robot has {robot.n_joints}")
+        self.config, self.pool, self.robot = config, pool, robot
+        self.cfg = asdict(config)
+        self.num_envs = n = config.num_envs
+        self.num_actions = PROTECTIVE_ACTION_DIM
+        self.max_episode_length = config.episode_steps
+        self.episode_length_buf = torch.zeros(n, dtype=torch.long)
+        self.device = "cpu"
+        self.default_q = default_joint_pos(robot)
+        self.kp, self.kd = nominal_gains(robot)
+        self.ids = actuator_ids(robot, robot.model)
+        self.joint_ids = np.array([mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in robot.joint_names])
+        self.root_body = mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_BODY, ROOT_BODY)
+        self.action_low, self.action_high = action_bounds(robot, self.default_q, config.action_scale)
+        self.layout = DamageLayout.from_robot(robot)
+        self.parts = contact_parts(robot.model, self.layout, config.reward.vulnerability_file)
+        self.spec = reward_spec(self.layout, self.parts, config.reward)
+        self.weights = weight_vector(config.reward.weights)
+        self.high_parts = self.parts.weight >= self.parts.weight.max()
+        self._pristine = {f: getattr(robot.model, f).copy() for f in MODEL_FIELDS}
+        self.models = [copy.deepcopy(robot.model) for _ in range(n)]
+        self.datas = [mujoco.MjData(m) for m in self.models]
+        self.rngs = [np.random.default_rng(np.random.SeedSequence([config.seed, k])) for k in range(n)]
+        self.randomizations = [None] * n
+        self.init_index = np.zeros(n, dtype=np.int64)
+        self.history = np.zeros((n, PROTECTIVE_HISTORY, PROTECTIVE_FRAME_DIM))
+        self.clean_history = np.zeros_like(self.history)
+        self.extras_obs = np.zeros((n, CRITIC_DIM - PROTECTIVE_HISTORY * PROTECTIVE_FRAME_DIM))
+        self.last_action = np.zeros((n, self.num_actions))
+        self.prev_dq = np.zeros((n, self.num_actions))
+        self.penalties = np.zeros((n, len(REWARD_TERMS)))
+        self.episode_peak_force = np.zeros(n)
+        self.episode_illegal = np.zeros(n, dtype=bool)
+        self.diverged = np.zeros(n, dtype=bool)
+        self._finished = {"max_contact_force_n": 0.0, "illegal_contact": 0.0}
+        self._pool = ThreadPoolExecutor(config.threads) if config.threads > 1 else None
+        self._chunks = np.array_split(np.arange(n), max(1, config.threads))
+        self._parallel(self._reset_env, np.arange(n))
+
+    # -- plumbing -------------------------------------------------------------------------------
+    def _parallel(self, fn, envs) -> None:
+        envs = np.asarray(envs)
+        if self._pool is None or len(envs) < 2:
+            for k in envs:
+                fn(int(k))
+            return
+        chunks = [c for c in np.array_split(envs, len(self._chunks)) if len(c)]
+        for f in [self._pool.submit(lambda c=c: [fn(int(k)) for k in c]) for c in chunks]:
+            f.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+    # -- reset ----------------------------------------------------------------------------------
+    def _reset_env(self, k: int, index: int | None = None) -> None:
+        rng, model, data = self.rngs[k], self.models[k], self.datas[k]
+        index = int(rng.integers(len(self.pool))) if index is None else index
+        self.init_index[k] = index
+        for f, value in self._pristine.items():
+            getattr(model, f)[...] = value
+        if self.pool.factors_json[index] != "[]":
+            apply_factor_edits(self.robot, model, self.pool.factors_json[index], float(self.pool.time_s[index]))
+        r = sample_randomization(rng, self.config.randomization, self.num_actions)
+        apply_randomization(model, r, self.root_body, self.joint_ids)
+        self.randomizations[k] = r
+        kp, kd = self.kp * r.kp_scale, self.kd * r.kd_scale     # falldata.controllers.apply_pd_command
+        model.actuator_gainprm[self.ids, 0] = kp
+        model.actuator_biasprm[self.ids, 1] = -kp
+        model.actuator_biasprm[self.ids, 2] = -kd
+        mujoco.mj_resetData(model, data)
+        mujoco.mj_setState(model, data, self.pool.physics_state[index], PHYSICS_STATE_SPEC)
+        mujoco.mj_forward(model, data)
+        zero = np.zeros(self.num_actions)
+        if rng.random() < self.config.stored_history_prob:
+            stored = self.pool.actor_history[index]
+            self.clean_history[k] = stored
+            self.history[k] = add_frame_noise(stored, self.config.noise, rng)
+        else:
+            self.clean_history[k] = clean_frame(data, self.robot.qpos_adr, self.robot.dof_adr, self.default_q, zero)
+            self.history[k] = noisy_frame(data, self.robot.qpos_adr, self.robot.dof_adr, self.default_q, zero,
+                                          self.config.noise, rng)
+        self.last_action[k] = 0.0
+        self.prev_dq[k] = data.qvel[self.robot.dof_adr]
+        self.extras_obs[k] = critic_extras(data, self.root_body, 0.0)
+        self.episode_peak_force[k] = 0.0
+        self.episode_illegal[k] = False
+        self.episode_length_buf[k] = 0
+
+    def reset(self) -> TensorDict:
+        self._parallel(self._reset_env, np.arange(self.num_envs))
+        return self.get_observations()
+
+    # -- step -----------------------------------------------------------------------------------
+    def _step_env(self, k: int, action: np.ndarray) -> None:
+        model, data, robot = self.models[k], self.datas[k], self.robot
+        data.ctrl[self.ids] = self.default_q + self.config.action_scale * action
+        impact = np.zeros(N_IMPACT)
+        for _ in range(SUBSTEPS):
+            mujoco.mj_step(model, data)
+            sample = measure_substep(model, data, self.spec)
+            np.maximum(impact, impact_penalties(sample, self.spec), out=impact)
+            self.episode_peak_force[k] = max(self.episode_peak_force[k], sample.part_force_n.max(initial=0.0))
+            self.episode_illegal[k] |= bool((sample.part_active & self.high_parts).any())
+        if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+            self.diverged[k] = True
+            self.penalties[k] = 0.0
+            return
+        q, dq = data.qpos[robot.qpos_adr], data.qvel[robot.dof_adr]
+        control = ControlSample(q, dq, (dq - self.prev_dq[k]) / CONTROL_DT_S, action, self.last_action[k])
+        self.penalties[k, :N_IMPACT] = impact
+        self.penalties[k, N_IMPACT:] = regulation_penalties(control, self.spec)
+        self.last_action[k] = action
+        self.prev_dq[k] = dq
+        self.history[k, :-1] = self.history[k, 1:]
+        self.clean_history[k, :-1] = self.clean_history[k, 1:]
+        self.history[k, -1] = noisy_frame(data, robot.qpos_adr, robot.dof_adr, self.default_q, action,
+                                          self.config.noise, self.rngs[k])
+        self.clean_history[k, -1] = clean_frame(data, robot.qpos_adr, robot.dof_adr, self.default_q, action)
+        self.extras_obs[k] = critic_extras(data, self.root_body,
+                                           (int(self.episode_length_buf[k]) + 1) / self.max_episode_length)
+
+    def bounded_action(self, actions: np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(actions, dtype=np.float64), self.action_low, self.action_high)
+
+    def step(self, actions: torch.Tensor):
+        a = self.bounded_action(actions.detach().cpu().numpy())
+        self.diverged[:] = False
+        self._parallel(lambda k: self._step_env(k, a[k]), np.arange(self.num_envs))
+        terms = self.penalties * self.weights                       # [N, terms], <= 0
+        rewards = np.maximum(terms.sum(axis=1), -self.config.reward.clip_per_step)
+        self.episode_length_buf += 1
+        done = (self.episode_length_buf.numpy() >= self.max_episode_length) | self.diverged
+        log = {f"/reward/{name}": float(terms[:, i].mean()) for i, name in enumerate(REWARD_TERMS)}
+        log["/env/diverged"] = float(self.diverged.mean())
+        finished = np.flatnonzero(done)
+        if len(finished):
+            self._finished = {"max_contact_force_n": float(self.episode_peak_force[finished].mean()),
+                              "illegal_contact": float(self.episode_illegal[finished].mean())}
+            self._parallel(self._reset_env, finished)
+        log.update({f"/episode/{key}": value for key, value in self._finished.items()})
+        extras = {"log": log}
+        return (self.get_observations(), torch.as_tensor(rewards, dtype=torch.float32),
+                torch.as_tensor(done, dtype=torch.long), extras)
+
+    def get_observations(self) -> TensorDict:
+        n = self.num_envs
+        policy = torch.as_tensor(self.history.reshape(n, -1), dtype=torch.float32)
+        critic = torch.as_tensor(np.concatenate([self.clean_history.reshape(n, -1), self.extras_obs], axis=1),
+                                 dtype=torch.float32)
+        return TensorDict({"policy": policy, "critic": critic}, batch_size=[n])

@@ -1,0 +1,68 @@
+"""Actor and critic observations.
+
+Actor ("policy" group): the falldata.controllers protective contract, exactly:
+per frame roll/pitch (2), base angular velocity (3, pelvis frame), projected gravity (3),
+q - q_default (29), dq (29), previous action (29) = 95; 5 frames oldest first = 475.
+Training adds the paper's observation noise to the measured terms (not to the action).
+Critic ("critic" group, privileged): the noise-free actor history plus root position (3),
+root linear velocity (3, world), whole-body centre of mass (3, world) and the episode
+progress t / T (1) = 485.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from falldata.controllers import PROTECTIVE_FRAME_DIM, PROTECTIVE_FRAME_TERMS, PROTECTIVE_HISTORY
+from falldata.simulator import projected_gravity, roll_pitch
+from policy.config import NoiseConfig
+
+FRAME_SLICES: dict[str, slice] = {}
+_start = 0
+for _name, _size in PROTECTIVE_FRAME_TERMS:
+    FRAME_SLICES[_name] = slice(_start, _start + _size)
+    _start += _size
+CRITIC_EXTRA_TERMS = (("root_pos", 3), ("root_lin_vel", 3), ("com_pos", 3), ("progress", 1))
+CRITIC_DIM = PROTECTIVE_FRAME_DIM * PROTECTIVE_HISTORY + sum(s for _, s in CRITIC_EXTRA_TERMS)
+
+
+def frame(quat: np.ndarray, ang_vel: np.ndarray, q_rel: np.ndarray, dq: np.ndarray, action: np.ndarray) -> np.ndarray:
+    """One contract frame from (possibly noisy) measurements."""
+    return np.concatenate([roll_pitch(quat), ang_vel, projected_gravity(quat), q_rel, dq, action])
+
+
+def clean_frame(data: mujoco.MjData, qpos_adr, dof_adr, default_q, action) -> np.ndarray:
+    return frame(data.qpos[3:7], data.qvel[3:6], data.qpos[qpos_adr] - default_q, data.qvel[dof_adr], action)
+
+
+def noisy_frame(data: mujoco.MjData, qpos_adr, dof_adr, default_q, action, noise: NoiseConfig,
+                rng: np.random.Generator) -> np.ndarray:
+    if not noise.enabled:
+        return clean_frame(data, qpos_adr, dof_adr, default_q, action)
+    n = len(qpos_adr)
+    quat = data.qpos[3:7] + rng.uniform(-noise.quat, noise.quat, 4)
+    quat /= np.linalg.norm(quat)
+    out = frame(quat, data.qvel[3:6] + rng.uniform(-noise.ang_vel_rad_s, noise.ang_vel_rad_s, 3),
+                data.qpos[qpos_adr] - default_q + rng.uniform(-noise.joint_pos_rad, noise.joint_pos_rad, n),
+                data.qvel[dof_adr] + rng.uniform(-noise.joint_vel_rad_s, noise.joint_vel_rad_s, n), action)
+    out[FRAME_SLICES["projected_gravity"]] += rng.uniform(-noise.gravity, noise.gravity, 3)
+    return out
+
+
+def add_frame_noise(frames: np.ndarray, noise: NoiseConfig, rng: np.random.Generator) -> np.ndarray:
+    """Noise on stored frames [T, 95] (roll/pitch get the quaternion's scale as an angle)."""
+    if not noise.enabled:
+        return frames.copy()
+    out = frames.copy()
+    t = len(frames)
+    for name, scale in (("roll_pitch", noise.quat), ("base_ang_vel", noise.ang_vel_rad_s),
+                        ("projected_gravity", noise.gravity), ("dof_pos", noise.joint_pos_rad),
+                        ("dof_vel", noise.joint_vel_rad_s)):
+        s = FRAME_SLICES[name]
+        out[:, s] += rng.uniform(-scale, scale, (t, s.stop - s.start))
+    return out
+
+
+def critic_extras(data: mujoco.MjData, root_body: int, progress: float) -> np.ndarray:
+    return np.concatenate([data.qpos[0:3], data.qvel[0:3], data.subtree_com[root_body], [progress]])

@@ -1,0 +1,150 @@
+"""Damage-aware reward (paper: "Damage-Aware Reward"): one small function per term.
+
+r_total = r_impact + r_regulation, r_impact = w_c r_contact + w_j r_joint + w_e r_torque.
+Every term returns a penalty >= 0 per env; the (negative) weights are
+config.RewardWeights. Impact terms are measured after every 5 ms sim step from
+falldata.damage's per-step quantities and the control step keeps the largest of its 4
+substeps (the damage metrics are peaks too); regulation terms are evaluated once per 50 Hz
+control step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import mujoco
+import numpy as np
+
+from falldata.damage import (
+    CONTACT_FORCE_EPS_N, DamageLayout, contact_forces, joint_load_torques_nm, joint_reaction_forces_n,
+)
+from policy.config import RewardConfig, RewardWeights
+from policy.vulnerability import ContactParts
+
+GRAVITY_M_S2 = 9.81
+
+
+@dataclass(frozen=True, eq=False)
+class RewardSpec:
+    """Model-side constants of the reward terms."""
+
+    parts: ContactParts
+    layout: DamageLayout
+    joint_force_threshold_n: np.ndarray   # [L]
+    soft_low: np.ndarray                  # [J] rad
+    soft_high: np.ndarray                 # [J] rad
+    alpha: float
+    force_unit_n: float
+
+
+def reward_spec(layout: DamageLayout, parts: ContactParts, config: RewardConfig) -> RewardSpec:
+    low, high = layout.joint_range[:, 0], layout.joint_range[:, 1]
+    mid, half = 0.5 * (low + high), 0.5 * (high - low) * config.soft_limit_fraction
+    return RewardSpec(parts, layout, np.full(len(layout.link_body_ids), config.joint_force_threshold_n),
+                      mid - half, mid + half, config.contact_alpha, config.force_unit_n)
+
+
+# -- what a sim step gives ---------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class SubstepSample:
+    part_force_n: np.ndarray        # [P] |net contact force| per part (ground + non-adjacent links)
+    part_active: np.ndarray         # [P] bool, in contact
+    joint_reaction_n: np.ndarray    # [L]
+    joint_torque_nm: np.ndarray     # [J] constraint load torque
+
+
+def part_contact_forces(model: mujoco.MjModel, data: mujoco.MjData, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
+    """[P] |vector sum of contact forces| per part and [P] in-contact flags.
+
+    Counts ground contacts and contacts between non-adjacent robot links (each side gets
+    its force); contacts between adjacent links are filtered as in falldata.damage.
+    """
+    contacts = contact_forces(model, data)
+    n_parts = len(spec.parts.names)
+    force = np.zeros((n_parts, 3))
+    active = np.zeros(n_parts, dtype=bool)
+    if len(contacts.normal_force_n):
+        g = contacts.geom
+        bodies = model.geom_bodyid[g]
+        keep = ~spec.layout.adjacent[bodies[:, 0], bodies[:, 1]] & (contacts.normal_force_n > CONTACT_FORCE_EPS_N)
+        for side, sign in ((1, 1.0), (0, -1.0)):        # the force acts on geom2, its opposite on geom1
+            part = spec.parts.geom_part[g[:, side]]
+            sel = keep & (part >= 0)
+            np.add.at(force, part[sel], sign * contacts.force_world_n[sel])
+            active[part[sel]] = True
+    return np.linalg.norm(force, axis=1), active
+
+
+def measure_substep(model: mujoco.MjModel, data: mujoco.MjData, spec: RewardSpec) -> SubstepSample:
+    force, active = part_contact_forces(model, data, spec)
+    return SubstepSample(force, active, joint_reaction_forces_n(model, data, spec.layout),
+                         joint_load_torques_nm(data, spec.layout))
+
+
+# -- impact terms (per sim step) ------------------------------------------------------------------
+def r_contact(s: SubstepSample, spec: RewardSpec) -> float:
+    """mean over in-contact parts + alpha * max of w_s [f - m g]_+ (kN)."""
+    if not s.part_active.any():
+        return 0.0
+    excess = spec.parts.weight * np.maximum(s.part_force_n - spec.parts.mass_kg * GRAVITY_M_S2, 0.0)
+    excess = excess[s.part_active] / spec.force_unit_n
+    return float(excess.mean() + spec.alpha * excess.max())
+
+
+def r_joint(s: SubstepSample, spec: RewardSpec) -> float:
+    """sum over joints of [f_joint - f_thresh]_+ (kN)."""
+    return float(np.maximum(s.joint_reaction_n - spec.joint_force_threshold_n, 0.0).sum() / spec.force_unit_n)
+
+
+def r_torque(s: SubstepSample, spec: RewardSpec) -> float:
+    """sum over joints of [|tau| / rated - 1]_+ (tau: constraint load torque, motor excluded)."""
+    return float(np.maximum(np.abs(s.joint_torque_nm) / spec.layout.torque_limit_nm - 1.0, 0.0).sum())
+
+
+# -- regulation terms (per control step) -----------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class ControlSample:
+    q: np.ndarray            # [J] rad
+    dq: np.ndarray           # [J] rad/s
+    ddq: np.ndarray          # [J] rad/s^2, (dq - dq_prev) / control dt
+    action: np.ndarray       # [J]
+    previous_action: np.ndarray
+
+
+def r_joint_limit(c: ControlSample, spec: RewardSpec) -> float:
+    return float((np.maximum(spec.soft_low - c.q, 0.0) + np.maximum(c.q - spec.soft_high, 0.0)).sum())
+
+
+def r_joint_vel(c: ControlSample, spec: RewardSpec) -> float:
+    return float(np.square(c.dq).sum())
+
+
+def r_joint_acc(c: ControlSample, spec: RewardSpec) -> float:
+    return float(np.square(c.ddq).sum())
+
+
+def r_action_rate(c: ControlSample, spec: RewardSpec) -> float:
+    return float(np.square(c.action - c.previous_action).sum())
+
+
+IMPACT_TERMS: dict[str, Callable[[SubstepSample, RewardSpec], float]] = {
+    "contact": r_contact, "joint": r_joint, "torque": r_torque,
+}
+REGULATION_TERMS: dict[str, Callable[[ControlSample, RewardSpec], float]] = {
+    "joint_limit": r_joint_limit, "joint_vel": r_joint_vel, "joint_acc": r_joint_acc, "action_rate": r_action_rate,
+}
+REWARD_TERMS = {**IMPACT_TERMS, **REGULATION_TERMS}
+
+
+def impact_penalties(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
+    return np.array([fn(s, spec) for fn in IMPACT_TERMS.values()])
+
+
+def regulation_penalties(c: ControlSample, spec: RewardSpec) -> np.ndarray:
+    return np.array([fn(c, spec) for fn in REGULATION_TERMS.values()])
+
+
+def weight_vector(weights: RewardWeights) -> np.ndarray:
+    """Weights in REWARD_TERMS order."""
+    return np.array([getattr(weights, name) for name in REWARD_TERMS])

@@ -1,0 +1,85 @@
+"""train_policy: PPO (rsl_rl OnPolicyRunner) on FallEnv, Stage I then Stage II.
+
+Stage I (`stage=1`): capsule model, Stage I init states sampled in memory. Stage II
+(`stage=2`): full mesh model, an init-state set (`init_dir`, the training split). `resume`
+takes a checkpoint (model_*.pt, e.g. Stage I's last) to continue from. The run folder
+holds rsl_rl's TensorBoard events and checkpoints (model_<it>.pt), `config.json` and
+`policy.onnx` (falldata.controllers contract, see policy/export.py).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+
+from falldata.controllers import default_joint_pos
+from falldata.errors import FalldataError
+from policy.config import EnvConfig, PPOConfig
+from policy.env import FallEnv
+from policy.export import export_actor
+from policy.init_sets import pool_from_set, stage_one_pool
+from policy.scene import stage_robot
+
+
+def make_env(config: EnvConfig, init_dir: Path | None, work_dir: Path, stage_one_states: int = 4096):
+    robot = stage_robot(config.stage, work_dir)
+    if config.stage == 2:
+        if init_dir is None:
+            raise FalldataError("stage 2 trains from an init-state set: give init_dir")
+        pool = pool_from_set(init_dir)
+    else:
+        pool = stage_one_pool(robot, stage_one_states, config.seed, default_joint_pos(robot))
+    return FallEnv(config, pool, robot)
+
+
+def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, resume: Path | None = None,
+                 iterations: int = 100, num_envs: int = 64, seed: int = 0, env_config: EnvConfig | None = None,
+                 ppo: PPOConfig = PPOConfig(), workers: int = 1) -> dict:
+    """Train (or continue) the protective policy; returns {"run_dir", "onnx", "checkpoint", ...}.
+
+    One iteration = one 40-step episode of every env. `workers` > 1 steps the envs in that
+    many processes (policy.parallel).
+    """
+    from rsl_rl.runners import OnPolicyRunner
+
+    if stage not in (1, 2):
+        raise FalldataError(f"stage must be 1 or 2, got {stage}")
+    if iterations < 1 or num_envs < 1:
+        raise FalldataError("iterations and num_envs must be >= 1")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config = replace(env_config or EnvConfig(), stage=stage, num_envs=num_envs, seed=seed)
+    torch.manual_seed(seed)
+    if workers > 1:
+        from policy.parallel import ProcessFallEnv
+        env = ProcessFallEnv(config, init_dir, out_dir, workers)
+    else:
+        env = make_env(config, init_dir, out_dir)
+    train_cfg = ppo.train_cfg(config.episode_steps, run_name=f"stage{stage}")
+    runner = OnPolicyRunner(env, train_cfg, log_dir=str(out_dir), device="cpu")
+    if resume is not None:
+        if not Path(resume).is_file():
+            raise FalldataError(f"checkpoint not found: {resume}")
+        runner.load(str(resume), load_cfg={"actor": True, "critic": True, "optimizer": True}, strict=True)
+        runner.current_learning_iteration = 0
+    info = {"stage": stage, "init_dir": str(init_dir) if init_dir else None, "resume": str(resume) if resume else None,
+            "num_envs": num_envs, "seed": seed, "workers": workers, "env": asdict(config), "ppo": asdict(ppo)}
+    (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=str))
+    start = time.time()
+    runner.learn(iterations)
+    done_iterations = iterations
+    wall = time.time() - start
+    checkpoint = out_dir / "final.pt"
+    runner.save(str(checkpoint))
+    env_steps = done_iterations * config.episode_steps * num_envs
+    info.update(iterations_done=done_iterations, wall_s=wall, env_steps=env_steps, env_steps_per_s=env_steps / wall)
+    onnx_path = export_actor(runner.alg.get_policy(), env, out_dir / "policy.onnx", training={
+        k: info[k] for k in ("stage", "init_dir", "resume", "num_envs", "seed", "iterations_done", "env_steps", "wall_s")})
+    info.update(onnx=str(onnx_path), checkpoint=str(checkpoint), run_dir=str(out_dir))
+    (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=str))
+    env.close()
+    return info
