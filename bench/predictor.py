@@ -29,7 +29,8 @@ from predictor.batching import targets  # noqa: E402
 from predictor.data import Normalizer, Sequences  # noqa: E402
 from predictor.export import OUTPUTS, onnx_bytes  # noqa: E402
 from predictor.models import build_model  # noqa: E402
-from predictor.train import TrainConfig, default_threads, fit  # noqa: E402
+from predictor.threads import ThreadGovernor, default_threads, wanted_threads  # noqa: E402
+from predictor.train import TrainConfig, fit  # noqa: E402
 
 N_FEATURES = 63
 PAPER_SEQUENCES = 65_536
@@ -57,17 +58,21 @@ def bench_training(arch: str, n: int, epochs: int, threads: int | None) -> float
     # Validation runs after every epoch, 1 validation sequence per 4 training ones (paper 65,536/16,384).
     train, val = synthetic_sequences(n, rng), synthetic_sequences(max(1, n // 4), rng)
     cfg = TrainConfig(arch=arch, epochs=epochs, threads=threads)
-    torch.set_num_threads(cfg.threads or default_threads(cfg.batch_size))
     torch.manual_seed(0)
     model = build_model(arch, N_FEATURES)
-    started = time.perf_counter()
-    fit(model, train, targets(train.labels, True), val, targets(val.labels, True), cfg)
-    elapsed = time.perf_counter() - started
+    governor = (ThreadGovernor(threads, adaptive=False) if threads else
+                ThreadGovernor(wanted_threads(cfg.batch_size), start=default_threads(cfg.batch_size)))
+    with governor:
+        started = time.perf_counter()
+        history = fit(model, train, targets(train.labels, True), val, targets(val.labels, True), cfg, None, governor)
+        elapsed = time.perf_counter() - started
     rate = n * epochs / elapsed
     paper_s = PAPER_SEQUENCES * PAPER_EPOCHS / rate
+    batch_s = ", ".join(f"{x:.1f}" for x in history["step_s"])
+    print(f"  {arch} batch times (s): {batch_s}")
     print(f"train {arch}: {n} synthetic sequences (+{len(val)} validation) x {epochs} epoch(s), "
           f"mean length {train.lengths.mean():.0f} steps, "
-          f"{torch.get_num_threads()} thread(s): {elapsed:.1f} s, {rate:.0f} sequences/s "
+          f"threads per batch {history['step_threads']}: {elapsed:.1f} s, {rate:.0f} sequences/s "
           f"-> paper-scale run (65,536 x 5 epochs) ~ {paper_s:.0f} s ({paper_s / 60:.1f} min)")
     return rate
 

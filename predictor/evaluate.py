@@ -28,7 +28,8 @@ from predictor.features import feature_spec
 from predictor.metrics import (
     DEFAULT_THRESHOLDS, EpisodePrediction, compute_metrics, lead_time_distribution, per_fall, threshold_sweep,
 )
-from predictor.train import EVAL_DIR, check_features, default_threads, load_model, read_run_config
+from predictor.threads import default_threads
+from predictor.train import EVAL_DIR, check_features, load_model, read_run_config
 
 SPLITS = ("val", "train", "all")
 DEFAULT_SAFE_UNTIL = "2T/3"

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -39,6 +38,7 @@ from predictor.export import INPUTS, OUTPUTS, onnx_bytes
 from predictor.features import feature_spec
 from predictor.memory import keep_freed_memory
 from predictor.models import ARCHS, build_model
+from predictor.threads import ThreadGovernor, default_threads, wanted_threads
 
 RUN_FORMAT = "falldata-predictor-run"
 RUN_VERSION = 1
@@ -65,7 +65,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     val_fraction: float = 0.2
     chunk_steps: int = DEFAULT_CHUNK_STEPS   # padded steps per forward/backward piece (speed only)
-    threads: int | None = None         # torch intra-op threads; None = see default_threads()
+    threads: int | None = None         # fixed torch threads; None = predictor.threads decides per batch
 
 
 @dataclass
@@ -79,47 +79,6 @@ class TrainSummary:
     elapsed_s: float
     sequences_per_s: float
     history: dict = field(default_factory=dict)
-
-
-def available_threads() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:
-        return max(1, os.cpu_count() or 1)
-
-
-def idle_cores(sample_s: float = 0.25) -> float | None:
-    """Cores left idle by other processes over `sample_s` seconds (/proc/stat; None elsewhere)."""
-    def snapshot():
-        with open("/proc/stat") as handle:
-            values = [int(v) for v in handle.readline().split()[1:]]
-        return values[3] + values[4], sum(values[:8])        # idle + iowait, total jiffies
-    try:
-        idle0, total0 = snapshot()
-        time.sleep(sample_s)                                 # we are idle while sampling
-        idle1, total1 = snapshot()
-    except (OSError, ValueError, IndexError):
-        return None
-    if total1 <= total0:
-        return None
-    return (idle1 - idle0) / (total1 - total0) * (os.cpu_count() or 1)
-
-
-def default_threads(batch_size: int) -> int:
-    """Torch threads for a batch: one per 512 sequences, up to the cores other work leaves us.
-
-    Per time step the GRU multiplies a [batch, 64] state; below a few hundred rows the
-    work per step is too small to split. And OpenMP threads that must share cores with
-    other busy processes stall each other at every step's barrier. Measured on 2 cores,
-    s per 4096-sequence batch: idle machine 2 threads ~2.3, 1 thread ~3.5; one core busy
-    elsewhere 2 threads 2.3, 1 thread 3.5; both cores busy (load ~5) 2 threads ~18, 1
-    thread ~3.5. So: the core we run on plus the cores idle right now (0.25 s sample).
-    """
-    wanted = min(available_threads(), max(1, batch_size // 512))
-    if wanted == 1:
-        return 1
-    idle = idle_cores()
-    return wanted if idle is None else max(1, min(wanted, 1 + int(idle + 0.25)))
 
 
 def _loss_sum(model, chunk) -> tuple[torch.Tensor, int, int]:
@@ -146,34 +105,44 @@ def evaluate_loss(model, seqs: Sequences, y_flat: np.ndarray, batch_size: int, c
 
 
 def fit(model, train: Sequences, y_train: np.ndarray, val: Sequences, y_val: np.ndarray, cfg: TrainConfig,
-        log: Log = None) -> dict:
+        log: Log = None, governor: ThreadGovernor | None = None) -> dict:
     """Train `model` in place on normalised sequences; returns the loss history."""
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 0xBA7C])
-    history = {"step_epoch": [], "step_loss": [], "epoch": [], "train_loss": [], "val_loss": [], "val_accuracy": []}
+    history = {"step_epoch": [], "step_loss": [], "step_threads": [], "step_s": [],
+               "epoch": [], "train_loss": [], "val_loss": [], "val_accuracy": []}
+    governor = governor or ThreadGovernor(torch.get_num_threads(), adaptive=False)
     model.train()
     with keep_freed_memory():
         for epoch in range(cfg.epochs):
-            _epoch(model, optimizer, train, y_train, val, y_val, cfg, rng, epoch, history, log)
+            _epoch(model, optimizer, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor)
     return history
 
 
-def _epoch(model, optimizer, train, y_train, val, y_val, cfg, rng, epoch, history, log) -> None:
+def _epoch(model, optimizer, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor) -> None:
     """One pass over the training set in random batches, then the validation loss."""
     epoch_batches = batches(len(train), cfg.batch_size, rng)
     epoch_total, epoch_count = 0.0, 0
     for b, batch in enumerate(epoch_batches):
+        batch_started = time.perf_counter()
         pieces = chunks(train, batch, y_train, cfg.chunk_steps)
         counted = int(sum(int((p.y != IGNORE).sum()) for p in pieces))
         if counted == 0:
             continue
         optimizer.zero_grad(set_to_none=True)
         batch_loss = 0.0
+        threads_used = []
         for piece in pieces:
+            piece_started = time.perf_counter()
+            threads_used.append(torch.get_num_threads())
             loss, _, _ = _loss_sum(model, piece)
             (loss / counted).backward()       # accumulates the full-batch mean gradient
             batch_loss += float(loss.detach())
+            governor.record(time.perf_counter() - piece_started, piece.x.shape[0] * piece.x.shape[1])
         optimizer.step()
+        governor.warm()
+        history["step_threads"].append(threads_used)
+        history["step_s"].append(time.perf_counter() - batch_started)
         history["step_epoch"].append(epoch + (b + 1) / len(epoch_batches))
         history["step_loss"].append(batch_loss / counted)
         epoch_total, epoch_count = epoch_total + batch_loss, epoch_count + counted
@@ -240,18 +209,16 @@ def train_with_config(dataset_dir: Path, out: Path, cfg: TrainConfig, log: Log =
                                 f"{cfg.labels!r}; generate more episodes")
 
     threads = cfg.threads or default_threads(cfg.batch_size)
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    governor = (ThreadGovernor(cfg.threads, adaptive=False) if cfg.threads else
+                ThreadGovernor(wanted_threads(cfg.batch_size), start=threads))
+    with governor:
         torch.manual_seed(cfg.seed)
         model = build_model(cfg.arch, spec.size)
         fit_started = time.perf_counter()
-        history = fit(model, train, y_train, val, y_val, cfg, log)
+        history = fit(model, train, y_train, val, y_val, cfg, log, governor)
         fit_s = time.perf_counter() - fit_started
         model.eval()
         onnx = onnx_bytes(model, normalizer)
-    finally:
-        torch.set_num_threads(previous_threads)
 
     config = run_config(dataset, label_set, spec, normalizer, model, cfg, train_eps, val_eps)
     metrics = {

@@ -330,3 +330,25 @@ def _relabelled_other_dataset(tmp_path, dataset_dir):
     manifest["config_hash"] = "0000000000000000"
     manifest_path.write_text(json.dumps(manifest))
     return other
+
+
+def test_thread_governor_follows_the_faster_thread_count():
+    from predictor.threads import ThreadGovernor
+
+    used = []
+    with ThreadGovernor(2, start=2, probe_every=8) as governor:
+        for chunk in range(120):
+            threads = governor.current
+            used.append(threads)
+            contended = chunk >= 40             # another job takes the second core from chunk 40 on
+            governor.record({2: 20.0 if contended else 2.0, 1: 3.5 if contended else 3.0}[threads], 1)
+            if chunk == 3:
+                governor.warm()                 # first batch done: scores count from now on
+    assert used[:6] == [2, 2, 2, 2, 2, 1]       # warm-up unscored, then 1 thread timed once
+    quiet, busy = "".join(map(str, used[6:40])), "".join(map(str, used[41:]))
+    assert quiet.count("1") <= 2                # probes only, and they get rarer as they lose
+    assert used[41] == 1 and busy.count("2") <= 2
+    with ThreadGovernor(1) as fixed:
+        fixed.warm()
+        fixed.record(100.0, 1)
+        assert fixed.current == 1
