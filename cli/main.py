@@ -210,11 +210,14 @@ def ablate_predictor_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default: DATASET/ablation)."),
     epochs: int = typer.Option(5, "--epochs", help="Training epochs per row."),
     seed: int = typer.Option(0, "--seed"),
+    batch_size: int = typer.Option(4096, "--batch-size", help="Sequences per batch."),
+    threshold: float = typer.Option(0.5, "--threshold", help="Alarm threshold for every row's FAR/LT."),
 ) -> None:
     """The paper's predictor ablation (MLP vs GRU, masked vs unmasked, t2 choices) as a Markdown table."""
     from predictor.ablate import ablate_predictor
 
-    table = _run(ablate_predictor, dataset, out, epochs=epochs, seed=seed, log=typer.echo)
+    table = _run(ablate_predictor, dataset, out, epochs=epochs, seed=seed, batch_size=batch_size,
+                 threshold=threshold, log=typer.echo)
     typer.echo(table)
 
 
