@@ -38,11 +38,12 @@ def make_env(config: EnvConfig, init_dir: Path | None, work_dir: Path, stage_one
 
 def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, resume: Path | None = None,
                  iterations: int = 100, num_envs: int = 64, seed: int = 0, env_config: EnvConfig | None = None,
-                 ppo: PPOConfig = PPOConfig(), workers: int = 1) -> dict:
+                 ppo: PPOConfig = PPOConfig(), workers: int = 1, max_minutes: float | None = None) -> dict:
     """Train (or continue) the protective policy; returns {"run_dir", "onnx", "checkpoint", ...}.
 
     One iteration = one 40-step episode of every env. `workers` > 1 steps the envs in that
-    many processes (policy.parallel).
+    many processes (policy.parallel). `max_minutes` stops at the first checkpoint interval
+    past that wall-clock budget (iterations is then an upper bound).
     """
     from rsl_rl.runners import OnPolicyRunner
 
@@ -70,8 +71,15 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
             "num_envs": num_envs, "seed": seed, "workers": workers, "env": asdict(config), "ppo": asdict(ppo)}
     (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=str))
     start = time.time()
-    runner.learn(iterations)
-    done_iterations = iterations
+    done_iterations = 0
+    chunk = iterations if max_minutes is None else max(1, min(iterations, ppo.save_interval))
+    while done_iterations < iterations:      # rsl_rl's learn() in chunks, to honour max_minutes
+        n = min(chunk, iterations - done_iterations)
+        runner.learn(n)
+        runner.current_learning_iteration += 1
+        done_iterations += n
+        if max_minutes is not None and (time.time() - start) / 60 >= max_minutes:
+            break
     wall = time.time() - start
     checkpoint = out_dir / "final.pt"
     runner.save(str(checkpoint))

@@ -1,0 +1,243 @@
+"""The protective-policy environment, reward terms and training (policy/).
+
+Reward terms on constructed situations (small MJCF scenes and hand-built samples), the
+env's reset / observation contract / domain randomisation on the capsule G1, the ONNX
+export under falldata.controllers' contract, and one PPO update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from falldata.controllers import OnnxController, PROTECTIVE_OBS_DIM, default_joint_pos
+from falldata.damage import DamageLayout
+from falldata.features import PHYSICS_STATE_SPEC
+from policy.config import EnvConfig, NoiseConfig, PPOConfig, RandomizationConfig, RewardConfig
+from policy.env import FallEnv
+from policy.export import export_actor
+from policy.init_sets import stage_one_pool
+from policy.observations import CRITIC_DIM
+from policy.randomization import restitution_to_damping_ratio
+from policy.rewards import (
+    GRAVITY_M_S2, ControlSample, SubstepSample, measure_substep, r_action_rate, r_contact, r_joint,
+    r_joint_acc, r_joint_limit, r_joint_vel, r_torque, reward_spec,
+)
+from policy.scene import capsule_scene_with_floor_pairs, stage_robot
+from policy.vulnerability import contact_parts
+
+BOXES = """
+<mujoco>
+  <option timestep="0.002"/>
+  <worldbody>
+    <geom name="floor" type="plane" size="5 5 0.1"/>
+    <body name="torso" pos="0 0 0.1">
+      <freejoint/>
+      <geom name="head" type="box" size="0.1 0.1 0.1" mass="2"/>
+      <body name="shin" pos="0 0 0.2">
+        <joint name="knee" type="hinge" axis="0 1 0" range="-1 1"/>
+        <geom name="shin_geom" type="box" size="0.05 0.05 0.12" mass="1"/>
+      </body>
+    </body>
+    <body name="crate" pos="1 0 0.1">
+      <freejoint/>
+      <geom name="crate_geom" type="box" size="0.1 0.1 0.1" mass="4"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+VMAP = """
+[levels]
+high = 1000.0
+medium = 1.0
+low = 0.5
+default = "low"
+[geoms]
+head = "high"
+[bodies]
+shin = "medium"
+"""
+
+
+@pytest.fixture(scope="module")
+def boxes(tmp_path_factory):
+    path = tmp_path_factory.mktemp("vmap") / "v.toml"
+    path.write_text(VMAP)
+    model = mujoco.MjModel.from_xml_string(BOXES)
+    layout = DamageLayout.from_model(model)
+    parts = contact_parts(model, layout, path)
+    return model, layout, parts, reward_spec(layout, parts, RewardConfig(vulnerability_file=path))
+
+
+@pytest.fixture(scope="module")
+def capsule_robot(tmp_path_factory):
+    xml, _ = capsule_scene_with_floor_pairs(tmp_path_factory.mktemp("scene"))
+    return stage_robot(1, xml=xml)
+
+
+@pytest.fixture(scope="module")
+def pool(capsule_robot):
+    return stage_one_pool(capsule_robot, 24, 0, default_joint_pos(capsule_robot))
+
+
+def quiet_config(**kw) -> EnvConfig:
+    return EnvConfig(stage=1, num_envs=2, threads=1, stored_history_prob=0.0,
+                     randomization=RandomizationConfig(enabled=False), noise=NoiseConfig(enabled=False), **kw)
+
+
+# -- reward terms --------------------------------------------------------------------------------
+def test_contact_parts_follow_the_vulnerability_map(boxes):
+    model, _, parts, _ = boxes
+    weight = dict(zip(parts.names, parts.weight))
+    assert weight == {"head": 1000.0, "shin": 1.0, "crate": 0.5}
+
+
+def test_contact_term_is_sensitivity_weighted_excess_force(boxes):
+    _, _, parts, spec = boxes
+    force = np.zeros(len(parts.names))
+    i = {n: k for k, n in enumerate(parts.names)}
+    force[i["head"]], force[i["crate"]] = 3000.0, 500.0
+    active = force > 0
+    s = SubstepSample(force, active, np.zeros(1), np.zeros(1))
+    head = 1000.0 * (3000.0 - parts.mass_kg[i["head"]] * GRAVITY_M_S2) / 1000.0
+    crate = 0.5 * (500.0 - parts.mass_kg[i["crate"]] * GRAVITY_M_S2) / 1000.0
+    assert r_contact(s, spec) == pytest.approx((head + crate) / 2 + 0.3 * head)
+    assert r_contact(SubstepSample(force, np.zeros_like(active), np.zeros(1), np.zeros(1)), spec) == 0.0
+
+
+def test_resting_bodies_cost_nothing_and_adjacent_contact_is_filtered(boxes):
+    model, _, parts, spec = boxes
+    data = mujoco.MjData(model)
+    for _ in range(500):                      # settle: torso on the floor, shin resting on the torso
+        mujoco.mj_step(model, data)
+    s = measure_substep(model, data, spec)
+    crate = parts.names.index("crate")
+    assert s.part_force_n[crate] == pytest.approx(4 * GRAVITY_M_S2, rel=0.02)   # its weight: no excess
+    only_crate = SubstepSample(s.part_force_n, np.arange(len(parts.names)) == crate, s.joint_reaction_n,
+                               s.joint_torque_nm)
+    assert r_contact(only_crate, spec) < 1e-3
+    # m_i g is the link's own weight (paper): the head carries the shin's 1 kg too, w_s = 1000.
+    head_excess = 1000.0 * GRAVITY_M_S2 / 1000.0
+    assert r_contact(s, spec) == pytest.approx(head_excess / 2 + 0.3 * head_excess, rel=0.03)
+    assert not s.part_active[parts.names.index("shin")]          # shin-torso contact: adjacent, filtered
+
+
+def test_impact_of_a_dropped_box_is_penalised(boxes):
+    model, _, parts, spec = boxes
+    data = mujoco.MjData(model)
+    data.qpos[9] = 0.3
+    data.qvel[8] = -6.0                       # the crate hits the floor at 6 m/s
+    peak = 0.0
+    for _ in range(100):
+        mujoco.mj_step(model, data)
+        peak = max(peak, r_contact(measure_substep(model, data, spec), spec))
+    assert peak > 0.5 * 1.3 * 0.05             # > 50 N excess at w_s = 0.5, in kN, mean + 0.3 max
+
+
+def test_joint_and_torque_terms_penalise_only_beyond_their_limits(boxes):
+    _, layout, _, spec = boxes
+    n_links, n_joints = len(layout.link_body_ids), len(layout.dof_adr)
+    reaction = np.full(n_links, 1000.0)
+    reaction[0] = spec.joint_force_threshold_n[0] + 500.0
+    s = SubstepSample(np.zeros(1), np.zeros(1, bool), reaction, np.zeros(n_joints))
+    assert r_joint(s, spec) == pytest.approx(0.5)
+    rated = layout.torque_limit_nm
+    torque = np.where(np.isfinite(rated), 2.5 * rated, 1e9)
+    s = SubstepSample(np.zeros(1), np.zeros(1, bool), reaction, torque)
+    assert r_torque(s, spec) == pytest.approx(1.5 * np.isfinite(rated).sum())
+
+
+def test_regulation_terms(boxes):
+    _, _, _, spec = boxes
+    q = spec.soft_high + 0.1
+    c = ControlSample(q, np.array([2.0]), np.array([10.0]), np.array([1.0]), np.array([0.5]))
+    assert r_joint_limit(c, spec) == pytest.approx(0.1)
+    assert r_joint_vel(c, spec) == 4.0 and r_joint_acc(c, spec) == 100.0 and r_action_rate(c, spec) == 0.25
+
+
+# -- scene, env ---------------------------------------------------------------------------------------
+def test_capsule_scene_collides_every_collision_geom_with_the_floor(capsule_robot):
+    m = capsule_robot.model
+    floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    paired = {int(a if b == floor else b) for a, b in zip(m.pair_geom1, m.pair_geom2) if floor in (a, b)}
+    collision = {g for g in range(m.ngeom) if m.geom_bodyid[g] != 0 and m.geom_group[g] in (3, 4)}
+    assert collision and collision <= paired
+    assert set(capsule_robot.protected_names) == {"head", "left_hand", "right_hand"}
+
+
+def test_env_reset_reproduces_the_stored_state(capsule_robot, pool):
+    env = FallEnv(quiet_config(), pool, capsule_robot)
+    for k in range(env.num_envs):
+        state = np.zeros(mujoco.mj_stateSize(env.models[k], PHYSICS_STATE_SPEC))
+        mujoco.mj_getState(env.models[k], env.datas[k], state, PHYSICS_STATE_SPEC)
+        np.testing.assert_array_equal(state, pool.physics_state[env.init_index[k]])
+    obs = env.get_observations()
+    assert obs["policy"].shape == (2, PROTECTIVE_OBS_DIM) and obs["critic"].shape == (2, CRITIC_DIM)
+    for _ in range(env.max_episode_length - 1):
+        _, rew, done, _ = env.step(torch.zeros(2, 29))
+        assert not done.any() and (rew <= 0).all()
+    assert all(d.qpos[2] > 0.05 for d in env.datas)        # fallen, not through the floor
+    _, _, done, _ = env.step(torch.zeros(2, 29))
+    assert done.all() and (env.episode_length_buf == 0).all()
+
+
+def test_domain_randomisation_stays_within_the_table(capsule_robot, pool):
+    cfg = replace(quiet_config(), num_envs=6, randomization=RandomizationConfig())
+    env = FallEnv(cfg, pool, capsule_robot)
+    base = capsule_robot.model
+    root = env.root_body
+    for r, m in zip(env.randomizations, env.models):
+        assert 0.3 <= r.friction <= 1.0 and np.all(m.geom_friction[:, 0] == r.friction)
+        assert 0.0 <= r.restitution <= 0.5 and restitution_to_damping_ratio(0.5) <= r.damping_ratio <= 1.0
+        assert -1.0 <= m.body_mass[root] - base.body_mass[root] <= 3.0
+        offset = m.body_ipos[root] - base.body_ipos[root]
+        assert np.all(np.abs(offset[:2]) <= 0.05) and abs(offset[2]) <= 0.01
+        assert np.all((r.kp_scale >= 0.7) & (r.kp_scale <= 1.5)) and np.all((r.kd_scale >= 0.5) & (r.kd_scale <= 3.0))
+        np.testing.assert_allclose(m.actuator_gainprm[env.ids, 0], env.kp * r.kp_scale)
+        assert np.abs(m.jnt_range[env.joint_ids] - base.jnt_range[env.joint_ids]).max() < 0.2
+    assert restitution_to_damping_ratio(0.0) == 1.0
+    assert restitution_to_damping_ratio(0.5) == pytest.approx(0.2155, abs=1e-3)
+
+
+def test_exported_onnx_acts_like_the_torch_actor_under_the_contract(capsule_robot, pool, tmp_path):
+    from rsl_rl.models import MLPModel
+    from tensordict import TensorDict
+
+    env = FallEnv(quiet_config(), pool, capsule_robot)
+    obs = env.get_observations()
+    actor = MLPModel(obs, {"actor": ["policy"], "critic": ["critic"]}, "actor", 29, hidden_dims=[64, 32, 16],
+                     obs_normalization=True, distribution_cfg={"class_name": "GaussianDistribution"})
+    actor.update_normalization(obs)
+    torch.manual_seed(0)
+    for p in actor.mlp.parameters():
+        p.data.normal_(0.0, 0.5)
+    path = export_actor(actor, env, tmp_path / "policy.onnx")
+    controller = OnnxController(path)
+    model, data = env.models[0], env.datas[0]
+    controller.reset(model, data, capsule_robot)
+    command = controller.targets_and_gains(model, data, capsule_robot)
+    # OnnxController's observation is the env's own first observation (history = switch frame).
+    np.testing.assert_allclose(controller.last_observation, obs["policy"][0].numpy(), atol=1e-6)
+    with torch.no_grad():
+        action = env.bounded_action(actor(TensorDict({"policy": obs["policy"][:1]}, batch_size=[1])).numpy())[0]
+    np.testing.assert_allclose(command.target_rad, env.default_q + env.config.action_scale * action, atol=1e-5)
+    assert np.all(command.target_rad >= capsule_robot.joint_range[:, 0] - 1e-6)
+    assert np.all(command.target_rad <= capsule_robot.joint_range[:, 1] + 1e-6)
+    np.testing.assert_array_equal(command.kp_nm_per_rad, env.kp)
+
+
+def test_one_ppo_update_changes_the_actor(capsule_robot, pool, tmp_path):
+    from rsl_rl.runners import OnPolicyRunner
+
+    env = FallEnv(replace(quiet_config(), num_envs=4, episode_steps=8), pool, capsule_robot)
+    ppo = PPOConfig(actor_hidden=(32, 32, 32), critic_hidden=(32, 32, 32), num_learning_epochs=1, num_mini_batches=1)
+    runner = OnPolicyRunner(env, ppo.train_cfg(8), log_dir=str(tmp_path), device="cpu")
+    before = [p.detach().clone() for p in runner.alg.get_policy().mlp.parameters()]
+    runner.learn(1)
+    after = list(runner.alg.get_policy().mlp.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(after, before))
+    assert list(tmp_path.glob("events.out.tfevents.*")) and list(tmp_path.glob("model_*.pt"))
