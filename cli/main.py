@@ -299,6 +299,34 @@ def eval_damage_cmd(
 
 
 @app.command()
+def simulate(
+    out_dir: Path = typer.Argument(..., help="New directory: unprotected/, protected/, switch_states/, summary."),
+    protect: str = typer.Option(..., "--protect", help="Protective controller: PATH.onnx, damping or default-pose."),
+    predictor: Path = typer.Option(..., "--predictor", help="Predictor run directory (its predictor.onnx streams)."),
+    episodes: int = typer.Option(200, "--episodes", help="Perturbed episodes."),
+    factors: int = typer.Option(3, "--factors", help="Most failure factors per episode, 1..3."),
+    seed: int = typer.Option(0, "--seed"),
+    threshold: Optional[float] = typer.Option(None, "--threshold", help="Switch when fall_prob >= this, in (0, 1)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
+) -> None:
+    """Closed loop: nominal walking, streaming predictor every 50 Hz step, protective controller on detection."""
+    from falldata.closed_loop import simulate_protect
+
+    if episodes < 1:
+        _fail("--episodes must be positive")
+    stats = _run(simulate_protect, out_dir, predictor, protect, episodes=episodes, seed=seed, max_factors=factors,
+                 threshold=threshold, workers=workers, progress=sys.stderr.isatty(), log=typer.echo)
+    typer.echo(
+        f"engaged {stats['engaged']}/{stats['valid']} episodes; false activations {stats['false_activations']}/"
+        f"{stats['twin_recovered']} recovered; falls caught before impact {stats['falls_protected_before_impact']}/"
+        f"{stats['twin_falls']}"
+    )
+    if "damage_table" in stats:
+        typer.echo(stats["damage_table"])
+    typer.echo(f"wrote {out_dir}/protect_summary.json")
+
+
+@app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("demo_out"), help="Where the demo writes its dataset and files."),
     episodes: int = typer.Option(32, "--episodes", help="Episodes to generate."),

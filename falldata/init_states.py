@@ -343,12 +343,19 @@ def sample_init(
     if not kept:
         raise FalldataError(f"no valid initial state among {offered} offered ({rejected})")
 
+    return write_init_set(out_dir, kept, robot, stage, source,
+                          {"offered": offered, "kept": len(kept), "rejected": rejected}, validity)
+
+
+def write_init_set(out_dir: Path, kept: list[Candidate], robot: RobotModel, stage: int, source: dict,
+                   counts: dict, validity: ValidityConfig | None = None) -> dict:
+    """Write states + manifest.json (last: marks the set complete); returns the manifest."""
     files = []
     for index, start in enumerate(range(0, len(kept), STATES_PER_FILE)):
         sink = io.BytesIO()
         pq.write_table(_states_table(kept[start: start + STATES_PER_FILE]), sink, compression="zstd")
         relative = STATES_FILE.format(index=index)
-        atomic_write_bytes(out_dir / relative, sink.getvalue())
+        atomic_write_bytes(Path(out_dir) / relative, sink.getvalue())
         files.append({"file": relative, "states": min(STATES_PER_FILE, len(kept) - start),
                       "sha256": hashlib.sha256(sink.getvalue()).hexdigest()})
     manifest = {
@@ -358,14 +365,14 @@ def sample_init(
         "stage": stage,
         "source": source,
         "robot": {"xml": str(robot.xml_path), "sha256": robot.model_sha256},
-        "validity": asdict(validity),
-        "counts": {"offered": offered, "kept": len(kept), "rejected": rejected},
+        "validity": asdict(validity) if validity is not None else None,
+        "counts": counts,
         "actor_observation": {"frame_terms": [list(t) for t in PROTECTIVE_FRAME_TERMS],
                               "history": PROTECTIVE_HISTORY, "order": "oldest first"},
         "physics_state_spec": int(PHYSICS_STATE_SPEC),
         "files": files,
     }
-    atomic_write_json(out_dir / "manifest.json", manifest)
+    atomic_write_json(Path(out_dir) / "manifest.json", manifest)
     return manifest
 
 

@@ -77,3 +77,23 @@ def helpers():
     h.context = context
     h.body_velocity_world = body_velocity_world
     return h
+
+
+@pytest.fixture(scope="session")
+def trained_small(tmp_path_factory):
+    """A small generated dataset with falls, labelled, and a briefly trained predictor run on it.
+
+    (dataset_dir, run_dir). Two epochs give a weak but real predictor: tests that need
+    detections use low thresholds.
+    """
+    from falldata.generate import generate_dataset
+    from falldata.labels import label_dataset
+    from predictor.train import train_predictor
+
+    root = tmp_path_factory.mktemp("trained_small")
+    dataset = root / "ds"
+    generate_dataset(dataset, episodes=12, seed=5, workers=2, episodes_per_shard=6, progress=False)
+    label_dataset(dataset)
+    run = root / "run"
+    train_predictor(dataset, run, epochs=2, batch_size=64)
+    return dataset, run

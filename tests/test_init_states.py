@@ -15,26 +15,11 @@ from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.eval_damage import eval_damage
 from falldata.features import PHYSICS_STATE_SPEC
-from falldata.generate import generate_dataset
 from falldata.init_states import (
     REJECT_PENETRATION, REJECT_SELF_COLLISION, ValidityConfig, open_init_states, rejection_reason, sample_init,
 )
-from falldata.labels import label_dataset
 from falldata.replay import episode_model, restore_step
 from falldata.simulator import reset_pose
-from predictor.train import train_predictor
-
-
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A small dataset with falls and a (briefly) trained predictor run on it."""
-    root = tmp_path_factory.mktemp("init")
-    dataset = root / "ds"
-    generate_dataset(dataset, episodes=12, seed=5, workers=2, episodes_per_shard=6, progress=False)
-    label_dataset(dataset)
-    run = root / "run"
-    train_predictor(dataset, run, epochs=2, batch_size=64)
-    return dataset, run
 
 
 def test_validity_filter_on_constructed_states(robot, policy):
@@ -68,8 +53,8 @@ def test_stage_one_states_are_valid_and_above_ground(tmp_path, robot):
         sample_init(None, tmp_path / "s1", stage=1, n_states=4)
 
 
-def test_stage_two_states_come_from_unsafe_pre_impact_steps(trained, tmp_path):
-    dataset_dir, run = trained
+def test_stage_two_states_come_from_unsafe_pre_impact_steps(trained_small, tmp_path):
+    dataset_dir, run = trained_small
     manifest = sample_init(dataset_dir, tmp_path / "s2", predictor_run=run, stage=2, threshold=0.05)
     assert manifest["source"]["threshold"] == 0.05
     states = open_init_states(tmp_path / "s2").states()
@@ -87,8 +72,8 @@ def test_stage_two_states_come_from_unsafe_pre_impact_steps(trained, tmp_path):
         np.testing.assert_allclose(last[37:66], frames["observation.joint_vel"][k], atol=1e-5)
 
 
-def test_restored_stage_two_state_continues_the_recording(trained, robot):
-    dataset = open_dataset(trained[0])
+def test_restored_stage_two_state_continues_the_recording(trained_small, robot):
+    dataset = open_dataset(trained_small[0])
     episodes = dataset.episodes()
     # An episode without system delay: with it, a queued target can change ctrl mid-step.
     rows = [r for r in episodes.iter_rows(named=True)
@@ -111,8 +96,8 @@ def test_restored_stage_two_state_continues_the_recording(trained, robot):
     np.testing.assert_array_equal(nxt, frames["physics_state"][k + 1])
 
 
-def test_eval_damage_rows_and_bad_input(trained, tmp_path):
-    dataset_dir, run = trained
+def test_eval_damage_rows_and_bad_input(trained_small, tmp_path):
+    dataset_dir, run = trained_small
     init = tmp_path / "s2"
     sample_init(dataset_dir, init, predictor_run=run, stage=2, threshold=0.05, max_per_episode=2)
     result = eval_damage(init, ["nominal", "damping"], workers=2, limit=6)

@@ -1,0 +1,72 @@
+"""`falldata simulate --protect`: the predictor switches control, identically to offline."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from falldata.closed_loop import simulate_protect
+from falldata.dataset.reader import open_dataset
+from falldata.errors import FalldataError
+
+THRESHOLD = 0.3
+
+
+@pytest.fixture(scope="module")
+def closed_loop(trained_small, tmp_path_factory):
+    out = tmp_path_factory.mktemp("closed") / "run"
+    summary = simulate_protect(out, trained_small[1], "damping", episodes=8, seed=5, threshold=THRESHOLD,
+                               workers=2, log=lambda *_: None)
+    return out, summary
+
+
+def test_switch_happens_where_the_offline_predictor_alarms(closed_loop):
+    out, summary = closed_loop
+    assert summary["switch_step_matches_offline_predictor"] == summary["valid"]
+    assert json.loads((out / "protect_summary.json").read_text())["engaged"] == summary["engaged"]
+    assert summary["false_activations"] <= summary["twin_recovered"]
+    assert summary["falls_protected_before_impact"] + summary["false_activations"] <= summary["engaged"] <= summary["valid"]
+    assert summary["falls_protected_before_impact"] + summary["falls_missed"] == summary["twin_falls"]
+
+
+def test_protected_episodes_are_identical_until_the_switch_then_differ(closed_loop):
+    out, _ = closed_loop
+    protected, twin = open_dataset(out / "protected"), open_dataset(out / "unprotected")
+    checked = 0
+    for row in protected.episodes().iter_rows(named=True):
+        i = row["episode_index"]
+        frames = protected.episode_frames(i, ["physics_state", "protect.active", "protect.fall_prob"])
+        twin_state = twin.episode_frames(i, ["physics_state"])["physics_state"]
+        active = frames["protect.active"]
+        if not active.any():
+            np.testing.assert_array_equal(frames["physics_state"], twin_state)
+            assert np.all(frames["protect.fall_prob"] < THRESHOLD)
+            continue
+        k = int(np.argmax(active))
+        assert frames["protect.fall_prob"][k] >= THRESHOLD and np.all(frames["protect.fall_prob"][:k] < THRESHOLD)
+        assert np.all(active[k:])                                  # protection stays on once engaged
+        np.testing.assert_array_equal(frames["physics_state"][: k + 1], twin_state[: k + 1])
+        n = min(len(twin_state), len(frames["physics_state"]))
+        assert not np.array_equal(frames["physics_state"][k + 2: n], twin_state[k + 2: n])
+        checked += 1
+    assert checked >= 1
+
+
+def test_damage_compares_protection_with_nominal(closed_loop):
+    _, summary = closed_loop
+    if summary["falls_protected_before_impact"] == 0:
+        pytest.skip("no fall was caught before impact in this small run")
+    assert set(summary["damage"]) == {"nominal", "damping"}
+    for row in summary["damage"].values():
+        assert row["n_trials"] == summary["falls_protected_before_impact"]
+        assert row["max_contact_force_n"]["mean"] > 0
+
+
+def test_bad_input(trained_small, tmp_path):
+    with pytest.raises(FalldataError, match="unknown controller"):
+        simulate_protect(tmp_path / "x", trained_small[1], "bogus", episodes=1)
+    with pytest.raises(FalldataError, match="threshold"):
+        simulate_protect(tmp_path / "x", trained_small[1], "damping", episodes=1, threshold=1.5)
+    assert not (tmp_path / "x").exists()
