@@ -333,15 +333,46 @@ def demo(
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:
-    """The pipeline end to end on small defaults: generate, summarise, export one MCAP."""
+    """The whole pipeline on small defaults: generate, label, train + evaluate the predictor, report,
+    initial states, damage baselines, MCAP export, closed-loop protection (damping as the protector)."""
+    from falldata.closed_loop import simulate_protect
+    from falldata.eval_damage import eval_damage
     from falldata.generate import generate_dataset
+    from falldata.init_states import sample_init
+    from falldata.labels import label_dataset
+    from falldata.report import build_report
+    from predictor.evaluate import eval_predictor
+    from predictor.train import train_predictor
 
-    dataset_dir = out_dir / "dataset"
-    summary = _run(generate_dataset, dataset_dir, episodes=episodes, seed=seed, workers=workers,
-                   progress=sys.stderr.isatty())
-    _print_summary(summary, header="[1/2] generate")
-    typer.echo("[2/2] export-mcap (first falling episode)")
-    _export_first(dataset_dir, 1, falls_first=True)
+    tty = sys.stderr.isatty()
+    dataset, run = out_dir / "dataset", out_dir / "predictor"
+    summary = _run(generate_dataset, dataset, episodes=episodes, seed=seed, workers=workers, progress=tty)
+    _print_summary(summary, header="[1/8] generate")
+    _run(label_dataset, dataset)
+    typer.echo("[2/8] label: t1 = 2T/3, t2 = T - 0.1 s")
+    # Small data: small batches and more epochs than the paper's 5 x 4096 (see README).
+    train = _run(train_predictor, dataset, run, epochs=10, batch_size=32, seed=seed)
+    typer.echo(f"[3/8] train-predictor: {train.train_episodes} train / {train.val_episodes} val episodes, "
+               f"val loss {train.val_loss:.4f}")
+    metrics = _run(eval_predictor, run, dataset)
+    lead = metrics["lead_time_mean_s"]
+    typer.echo(f"[4/8] eval-predictor: FAR {100 * metrics['far']:.2f}%, lead time "
+               f"{'n/a' if lead is None else f'{lead:.2f} s'} over {metrics['n_falls']} validation falls")
+    report_path = _run(build_report, dataset, out_dir / "report.html", run)
+    typer.echo(f"[5/8] report: {report_path}")
+    init = out_dir / "init_states"
+    manifest = _run(sample_init, dataset, init, run, 2, 0.3, 4)
+    typer.echo(f"[6/8] sample-init: kept {manifest['counts']['kept']} of {manifest['counts']['offered']} states "
+               f"(threshold 0.3)")
+    damage = _run(eval_damage, init, ["nominal", "default-pose", "damping"], workers, 32)
+    typer.echo("[7/8] eval-damage (first 32 states):\n" + damage["table"])
+    paths = _export_first(dataset, 1, falls_first=True)
+    typer.echo(f"[8/8] export-mcap: {paths[0]} (falldata view {paths[0]})")
+    stats = _run(simulate_protect, out_dir / "closed_loop", run, "damping", episodes=16, seed=seed + 1,
+                 threshold=0.3, workers=workers, log=lambda *_: None)
+    typer.echo(f"closed loop (damping on detection, 16 episodes): engaged {stats['engaged']}, false activations "
+               f"{stats['false_activations']}/{stats['twin_recovered']} recovered, falls caught before impact "
+               f"{stats['falls_protected_before_impact']}/{stats['twin_falls']}")
 
 
 def main() -> None:  # pragma: no cover - console entry point

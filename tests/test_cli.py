@@ -126,3 +126,16 @@ def test_help_explains_units_and_ranges():
     assert result.exit_code == 0
     for text in ("1..3", "m/s", "ms", "cm"):
         assert text in result.output
+
+
+def test_demo_runs_the_whole_pipeline(tmp_path):
+    result = _invoke("demo", tmp_path / "demo", "--episodes", "12", "--seed", "5", "--workers", "2")
+    assert result.exit_code == 0, result.output + result.stderr
+    for step in range(1, 9):
+        assert f"[{step}/8]" in result.output
+    out = tmp_path / "demo"
+    assert (out / "report.html").stat().st_size > 10_000
+    assert (out / "predictor" / "predictor.onnx").exists()
+    assert (out / "init_states" / "eval" / "damage.md").exists()
+    assert list((out / "dataset" / "mcap").glob("*.mcap"))
+    assert (out / "closed_loop" / "protect_summary.json").exists()
