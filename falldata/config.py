@@ -40,8 +40,12 @@ class GenerateConfig:
     def config_hash(self) -> str:
         """Hash of the data-determining config: a dataset only ever resumes with the same one.
 
-        The policy and robot enter by content hash, not by path.
+        The policy and robot enter by content hash, not by path; the falldata version enters
+        too, so that a dataset never mixes episodes simulated by different code.
         """
+        from falldata import __version__
+
         payload = self.to_json()
         payload.pop("policy")
+        payload["falldata_version"] = __version__
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

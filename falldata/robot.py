@@ -155,23 +155,21 @@ def _disable_trip_slots(model: mujoco.MjModel, slot_ids: list[int]) -> None:
     model.bvh_aabb[start:start + count] = [0.0, 0.0, 0.0, 1e10, 1e10, 1e10]
 
 
+def _add_ground_contact_sensor(spec: mujoco.MjSpec, name: str, objtype, objname: str) -> None:
+    """Contact count and net force between `objname` and anything on the world body (dim 4)."""
+    spec.add_sensor(
+        name=name, type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=objtype, objname=objname,
+        reftype=mujoco.mjtObj.mjOBJ_BODY, refname="world",
+        intprm=[_contact_dataspec("found force"), 3, 1],   # reduce = net force, 1 slot
+    )
+
+
 def _add_sensors(spec: mujoco.MjSpec, body_names, protected_geoms, joint_names) -> None:
-    contact_data = "found force"
     for name in body_names:
-        spec.add_sensor(
-            name=f"contact_{name}", type=mujoco.mjtSensor.mjSENS_CONTACT,
-            objtype=mujoco.mjtObj.mjOBJ_BODY, objname=name,
-            reftype=mujoco.mjtObj.mjOBJ_BODY, refname="world",
-            intprm=[_contact_dataspec(contact_data), 3, 1],
-        )
+        _add_ground_contact_sensor(spec, f"contact_{name}", mujoco.mjtObj.mjOBJ_BODY, name)
     for part, geoms in protected_geoms.items():
         for geom in geoms:
-            spec.add_sensor(
-                name=f"protected_{part}_{geom}", type=mujoco.mjtSensor.mjSENS_CONTACT,
-                objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=geom,
-                reftype=mujoco.mjtObj.mjOBJ_BODY, refname="world",
-                intprm=[_contact_dataspec(contact_data), 3, 1],
-            )
+            _add_ground_contact_sensor(spec, f"protected_{part}_{geom}", mujoco.mjtObj.mjOBJ_GEOM, geom)
     for name in joint_names:
         spec.add_sensor(name=f"tau_{name}", type=mujoco.mjtSensor.mjSENS_JOINTACTFRC,
                         objtype=mujoco.mjtObj.mjOBJ_JOINT, objname=name)
