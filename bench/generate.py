@@ -111,10 +111,11 @@ def bare_replay(robot, results) -> tuple[int, float, float]:
     return n, wall, cpu
 
 
-def run_generate(out_dir: Path, episodes: int, workers: int, seed: int):
+def run_generate(out_dir: Path, episodes: int, workers: int, seed: int, executor: str = "process"):
     """The whole pipeline, `falldata.generate.generate_dataset`, in a fresh Python process (so
     that no run inherits another's warm state); None if it is missing."""
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--_child", str(out_dir), str(episodes), str(workers), str(seed)]
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--_child", str(out_dir), str(episodes), str(workers),
+           str(seed), executor]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode == 3:
         return None
@@ -123,12 +124,12 @@ def run_generate(out_dir: Path, episodes: int, workers: int, seed: int):
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def _child(out_dir: str, episodes: int, workers: int, seed: int) -> int:
+def _child(out_dir: str, episodes: int, workers: int, seed: int, executor: str) -> int:
     try:
         from falldata.generate import generate_dataset
     except ImportError:
         return 3
-    wanted = {"episodes": episodes, "workers": workers, "seed": seed, "progress": False}
+    wanted = {"episodes": episodes, "workers": workers, "seed": seed, "progress": False, "executor": executor}
     accepted = inspect.signature(generate_dataset).parameters
     clock = Clock()
     summary = generate_dataset(Path(out_dir), **{k: v for k, v in wanted.items() if k in accepted})
@@ -171,13 +172,15 @@ def print_table(rows: list[tuple[str, str, str]], title: str) -> None:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--_child"]:
-        out_dir, episodes, workers, seed = argv[1:5]
-        return _child(out_dir, int(episodes), int(workers), int(seed))
+        out_dir, episodes, workers, seed, executor = argv[1:6]
+        return _child(out_dir, int(episodes), int(workers), int(seed), executor)
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=128, help="episodes per measurement (default 128)")
     parser.add_argument("--envs", type=int, default=16, help="lockstep envs of the simulator (default 16)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--skip-generate", action="store_true", help="skip (c)-(e), the dataset runs")
+    parser.add_argument("--executor", choices=("process", "ray"), default="process",
+                        help="ray: also time generate on a local Ray runtime next to the local workers")
     args = parser.parse_args(argv)
     n = args.episodes
     load_start = os.getloadavg()[0]
@@ -259,6 +262,12 @@ def main(argv=None) -> int:
                 rows.append((f"(d) {PAPER_TRAJECTORIES:,} trajectories, 2 cores", f"{hours:.1f} h",
                              f"{PAPER_TRAJECTORIES:,} eps / {steady[2]:.2f} eps/s (c, 2 workers, "
                              f"{'steady' if use_steady else 'start-up included'})"))
+                if args.executor == "ray":
+                    ray_run = run_generate(Path(tmp) / f"ray-{n}", n, 2, args.seed, executor="ray")
+                    rows.append(("(c) generate, Ray (local, all CPUs)", f"{n / ray_run['call_s']:.2f} eps/s",
+                                 f"{n} eps in {ray_run['call_s']:.1f} s incl. Ray start-up "
+                                 f"({n / ray_run['elapsed_s']:.2f} eps/s after set-up); local 2 workers: "
+                                 f"{whole[2]:.2f} eps/s"))
                 data_bytes, total_bytes = parquet_bytes(Path(tmp) / f"w1-{n}")
                 frames = runs[1, n]["frames"] or 0
                 if frames:
