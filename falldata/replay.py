@@ -14,6 +14,7 @@ import json
 import mujoco
 import numpy as np
 
+from falldata.errors import FalldataError
 from falldata.factors.dynamics_mismatch import apply_dynamics_mismatch
 from falldata.factors.foot_trip import apply_trip_geometry
 from falldata.features import PHYSICS_STATE_SPEC
@@ -50,7 +51,12 @@ def episode_model(robot: RobotModel, factors_json: str, time_s: float) -> mujoco
 
 def restore_step(model: mujoco.MjModel, physics_state: np.ndarray) -> mujoco.MjData:
     """New MjData in the recorded state (derived quantities computed by mj_forward)."""
+    state = np.asarray(physics_state, dtype=np.float64)
+    expected = mujoco.mj_stateSize(model, PHYSICS_STATE_SPEC)
+    if state.shape != (expected,) or not np.isfinite(state).all():
+        raise FalldataError(f"a recorded state does not restore on this model: {state.shape[0] if state.ndim else 0} "
+                            f"values (finite: {bool(np.isfinite(state).all())}), the model needs {expected}")
     data = mujoco.MjData(model)
-    mujoco.mj_setState(model, data, np.asarray(physics_state, dtype=np.float64), PHYSICS_STATE_SPEC)
+    mujoco.mj_setState(model, data, state, PHYSICS_STATE_SPEC)
     mujoco.mj_forward(model, data)
     return data

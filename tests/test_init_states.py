@@ -125,3 +125,12 @@ def test_eval_damage_rows_and_bad_input(trained_small, tmp_path):
     (other / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(FalldataError, match="cannot read"):
         eval_damage(other, ["damping"], limit=1)
+
+
+def test_state_that_does_not_restore_is_refused(robot):
+    with pytest.raises(FalldataError, match="does not restore"):
+        restore_step(robot.model, np.zeros(10))
+    bad = np.zeros(mujoco.mj_stateSize(robot.model, PHYSICS_STATE_SPEC))
+    bad[3] = np.nan
+    with pytest.raises(FalldataError, match="does not restore"):
+        restore_step(robot.model, bad)
