@@ -94,6 +94,6 @@ def _write_subset(manifest: dict, table, out_dir: Path, split: dict) -> None:
     atomic_write_bytes(out_dir / relative, sink.getvalue())
     sub = json.loads(json.dumps(manifest))
     sub["files"] = [{"file": relative, "states": table.num_rows, "sha256": hashlib.sha256(sink.getvalue()).hexdigest()}]
-    sub["counts"] = {**sub.get("counts", {}), "kept": table.num_rows}
+    sub["counts"] = {"kept": table.num_rows, "parent": manifest.get("counts", {})}
     sub["split"] = split
     atomic_write_json(out_dir / "manifest.json", sub)
