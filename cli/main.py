@@ -326,6 +326,27 @@ def simulate(
     typer.echo(f"wrote {out_dir}/protect_summary.json")
 
 
+@app.command("train-policy")
+def train_policy_cmd(
+    out: Path = typer.Option(..., "--out", help="Run directory (checkpoints, TensorBoard events, policy.onnx)."),
+    stage: int = typer.Option(1, "--stage", help="1: capsule colliders, random near-default falls; 2: mesh colliders, init set."),
+    init_dir: Optional[Path] = typer.Option(None, "--init", help="Stage 2: init-state set (falldata sample-init)."),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Checkpoint (model_*.pt) to continue from, e.g. Stage I's."),
+    iterations: int = typer.Option(100, "--iterations", help="PPO iterations (one 40-step episode of every env each)."),
+    num_envs: int = typer.Option(64, "--envs", help="Parallel MuJoCo envs."),
+    workers: int = typer.Option(1, "--workers", help="Processes stepping the envs."),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Wall-clock budget; stops at a checkpoint."),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """Train the protective policy with PPO (rsl_rl, asymmetric actor-critic) and export its ONNX actor."""
+    from policy.train import train_policy
+
+    result = _run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
+                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes)
+    typer.echo(f"{result['run_dir']}: {result['iterations_done']} iterations, {result['env_steps']} env steps in "
+               f"{result['wall_s']:.0f} s ({result['env_steps_per_s']:.0f}/s); actor: {result['onnx']}")
+
+
 @app.command()
 def demo(
     out_dir: Path = typer.Argument(Path("demo_out"), help="Where the demo writes its dataset and files."),
