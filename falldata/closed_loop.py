@@ -20,15 +20,14 @@ noise corrupts what the nominal policy sees.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from falldata.config import EpisodeConfig, GenerateConfig
-from falldata.controllers import BASELINES, OnnxController, actuator_ids, make_baseline
+from falldata.config import GenerateConfig
+from falldata.controllers import BASELINES, OnnxController, actuator_ids, apply_pd_gains, make_baseline
 from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH, STATS_PATH, TASKS_PATH, atomic_write_json
 from falldata.dataset.manifest import aggregate_stats, falldata_json, info_json, tasks_parquet
 from falldata.dataset.reader import open_dataset
@@ -37,7 +36,7 @@ from falldata.dataset.writer import write_shard
 from falldata.episode import max_episode_steps, sample_episode
 from falldata.errors import FalldataError
 from falldata.eval_damage import check_controller_name, eval_damage
-from falldata.factors.cooccurrence import load_table
+from falldata.factors.cooccurrence import table_from_json
 from falldata.features import Feature, frame_features
 from falldata.generate import generate_dataset
 from falldata.init_states import Candidate, StreamingPredictor, frames_from_recording, write_init_set
@@ -68,7 +67,7 @@ def run_protected_episode(env: _Env, spec, policy: NominalPolicy, predictor: Str
     env.start(spec, contract.default_joint_pos)
     phase = GaitPhase(1)
     obs = np.zeros((1, OBS_DIM), dtype=np.float32)
-    hidden = np.zeros((1, 1, predictor.state_size), dtype=np.float32)
+    hidden = predictor.initial_hidden()
     probs, active = [], []
     controller, engage_step, ids = None, None, None
     while not env.done:
@@ -77,20 +76,16 @@ def run_protected_episode(env: _Env, spec, policy: NominalPolicy, predictor: Str
         env.observe(phase.phase[0], obs[0])
         k = env.step
         columns = {s["column"]: env.buffers[s["column"]][k: k + 1] for s in predictor.sources}
-        features = predictor.features(columns)
-        prob, hidden = predictor.session.run(None, {"features": features, "hidden": hidden})
-        probs.append(float(prob[0]))
-        if controller is None and prob[0] >= threshold:
+        prob, hidden = predictor.step(predictor.features(columns)[0], hidden)
+        probs.append(prob)
+        if controller is None and prob >= threshold:
             controller, engage_step = _controller(controller_name), k
             ids = actuator_ids(robot, env.model)
             controller.reset(env.model, env.data, robot)
         if controller is not None:
             command = controller.targets_and_gains(env.model, env.data, robot)
             # Gains now; the target goes through the env's action path (and its latency queue).
-            model = env.model
-            model.actuator_gainprm[ids, 0] = command.kp_nm_per_rad
-            model.actuator_biasprm[ids, 1] = -command.kp_nm_per_rad
-            model.actuator_biasprm[ids, 2] = -command.kd_nms_per_rad
+            apply_pd_gains(env.model, ids, command)
             action = (command.target_rad - contract.default_joint_pos) / contract.action_scale
         else:
             action = policy.act(obs)[0]
@@ -142,9 +137,9 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
     log("[2/4] protected closed loop")
     pol = NominalPolicy(policy)
     robot = build_robot(pol.contract)
-    table = load_table()
-    config = GenerateConfig(**{**twin.manifest["config"], "episode": EpisodeConfig(
-        **{k: tuple(v) if isinstance(v, list) else v for k, v in twin.manifest["config"]["episode"].items()})})
+    # The twins' own config and factor table: the same episode specs, step for step.
+    config = GenerateConfig.from_json(twin.manifest["config"])
+    table = table_from_json(config.factor_table)
     features = {**frame_features(robot), **PROTECT_FEATURES}
     env_features = {**frame_features(robot), "timestamp": Feature("float32", (), None, "s", "")}
     env = _Env(robot, config, env_features, max_episode_steps(config, CONTROL_DT_S))
@@ -163,12 +158,12 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
             shards.append(write_shard(storage, len(shards), results, features, first_index,
                                       pol.contract.sha256, robot.model_sha256))
             results = []
-    storage.write_atomic(INFO_PATH, (json.dumps(info_json(features, shards), indent=2) + "\n").encode())
+    storage.write_json(INFO_PATH, info_json(features, shards))
     manifest = falldata_json(config, pol.contract, robot, shards, features)
     manifest["closed_loop"] = {"predictor_run": str(Path(predictor_run).absolute()), "threshold": threshold,
                                "controller": controller}
-    storage.write_atomic(MANIFEST_PATH, (json.dumps(manifest, indent=2) + "\n").encode())
-    storage.write_atomic(STATS_PATH, (json.dumps(aggregate_stats(storage, shards)) + "\n").encode())
+    storage.write_json(MANIFEST_PATH, manifest)
+    storage.write_json(STATS_PATH, aggregate_stats(storage, shards))
 
     # 3. Engagement statistics against the twins.
     twin_rows = {r["episode_index"]: r for r in twin.episodes().iter_rows(named=True)}

@@ -37,6 +37,12 @@ class GenerateConfig:
     def to_json(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_json(cls, raw: dict) -> "GenerateConfig":
+        """Inverse of to_json (as stored in meta/falldata.json: tuples come back as lists)."""
+        episode = {k: tuple(v) if isinstance(v, list) else v for k, v in raw["episode"].items()}
+        return cls(**{**raw, "episode": EpisodeConfig(**episode)})
+
     def config_hash(self) -> str:
         """Hash of the data-determining config: a dataset only ever resumes with the same one.
 

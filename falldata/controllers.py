@@ -82,11 +82,16 @@ def nominal_gains(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
     return robot.model.actuator_gainprm[ids, 0].copy(), -robot.model.actuator_biasprm[ids, 2].copy()
 
 
-def apply_pd_command(model: mujoco.MjModel, data: mujoco.MjData, ids: np.ndarray, command: PdCommand) -> None:
-    """tau = kp*ctrl - kp*q - kd*dq: gain kp, bias (0, -kp, -kd), ctrl = target."""
+def apply_pd_gains(model: mujoco.MjModel, ids: np.ndarray, command: PdCommand) -> None:
+    """tau = kp*ctrl - kp*q - kd*dq: gain kp, bias (0, -kp, -kd)."""
     model.actuator_gainprm[ids, 0] = command.kp_nm_per_rad
     model.actuator_biasprm[ids, 1] = -command.kp_nm_per_rad
     model.actuator_biasprm[ids, 2] = -command.kd_nms_per_rad
+
+
+def apply_pd_command(model: mujoco.MjModel, data: mujoco.MjData, ids: np.ndarray, command: PdCommand) -> None:
+    """The command's gains, and ctrl = its target at once."""
+    apply_pd_gains(model, ids, command)
     data.ctrl[ids] = command.target_rad
 
 

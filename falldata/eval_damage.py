@@ -8,7 +8,6 @@ table, one row per controller, as Markdown and JSON.
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -23,6 +22,7 @@ from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
 from falldata.errors import FalldataError
 from falldata.init_states import open_init_states
 from falldata.nominal import NominalPolicy
+from falldata.progress import counter
 from falldata.replay import episode_model, restore_step
 from falldata.robot import build_robot
 
@@ -90,16 +90,15 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
     batches = [rows[i: i + chunk] for i in range(0, n, chunk)]
     summaries: dict[str, dict] = {}
     context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    bar = _bar(progress, n * len(controllers))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
-                             initargs=(policy_name, xml and str(xml))) as pool:
+    with counter("eval-damage", n * len(controllers), progress) as advance, ProcessPoolExecutor(
+            max_workers=workers, mp_context=context, initializer=_init_worker,
+            initargs=(policy_name, xml and str(xml))) as pool:
         for name in controllers:
             trials: list[dict] = []
             for result in pool.map(_run_trials, [name] * len(batches), batches):
                 trials.extend(result)
-                bar(len(result))
+                advance(len(result))
             summaries[name] = summarise([_Metrics(t) for t in trials])
-    _bar_close(bar)
     out_dir = Path(out_dir) if out_dir else Path(init_dir) / "eval"
     table = format_table(summaries)
     atomic_write_bytes(out_dir / "damage.md", (table + "\n").encode())
@@ -112,24 +111,3 @@ class _Metrics:
 
     def __init__(self, values: dict):
         self.__dict__.update(values)
-
-
-def _bar(enabled: bool, total: int):
-    if not enabled:
-        return lambda k: None
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    progress = Progress(TextColumn("[bold]eval-damage"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    task = progress.add_task("trials", total=total)
-    progress.start()
-
-    def advance(k: int) -> None:
-        progress.advance(task, k)
-
-    advance.progress = progress
-    return advance
-
-
-def _bar_close(bar) -> None:
-    if hasattr(bar, "progress"):
-        bar.progress.stop()

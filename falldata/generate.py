@@ -49,10 +49,6 @@ class GenerateSummary:
         return self.new_episodes / self.elapsed_s if self.elapsed_s > 0 else 0.0
 
 
-def _json_bytes(payload: dict) -> bytes:
-    return (json.dumps(payload, indent=2) + "\n").encode()
-
-
 def existing_shards(storage: Storage, config_hash: str, episodes_per_shard: int) -> list[dict]:
     """The complete shard prefix of an existing dataset (after checking its config)."""
     if not storage.exists(MANIFEST_PATH):
@@ -186,8 +182,8 @@ def generate_dataset(
         return totals(shards)["falls" if falls is not None else "episodes"]
 
     def write_meta() -> None:
-        storage.write_atomic(INFO_PATH, _json_bytes(info_json(features, shards)))
-        storage.write_atomic(MANIFEST_PATH, _json_bytes(falldata_json(config, pol.contract, robot, shards, features)))
+        storage.write_json(INFO_PATH, info_json(features, shards))
+        storage.write_json(MANIFEST_PATH, falldata_json(config, pol.contract, robot, shards, features))
 
     if not storage.exists(MANIFEST_PATH):
         storage.write_atomic(TASKS_PATH, tasks_parquet())
@@ -234,7 +230,7 @@ def generate_dataset(
         runner.close()
         bar.close()
         storage.remove_temp_files()
-    storage.write_atomic(STATS_PATH, _json_bytes(aggregate_stats(storage, shards)))
+    storage.write_json(STATS_PATH, aggregate_stats(storage, shards))
     after = totals(shards)
     return GenerateSummary(
         out_dir=storage.display,

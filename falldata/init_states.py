@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -36,6 +35,7 @@ from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.features import PHYSICS_STATE_SPEC
 from falldata.nominal import CONTROL_DT_S, NominalPolicy
+from falldata.progress import counter
 from falldata.replay import episode_model, model_edits, restore_step
 from falldata.robot import RobotModel, build_robot
 from falldata.simulator import projected_gravity, roll_pitch
@@ -145,12 +145,21 @@ class StreamingPredictor:
         return np.stack([frames[s["column"]][:, s["element"]] + s["offset"] for s in self.sources],
                         axis=1).astype(np.float32)
 
+    def initial_hidden(self) -> np.ndarray:
+        """The recurrent state at episode start (zeros)."""
+        return np.zeros((1, 1, self.state_size), dtype=np.float32)
+
+    def step(self, features: np.ndarray, hidden: np.ndarray) -> tuple[float, np.ndarray]:
+        """One 50 Hz step: features [63] -> (fall_prob, next hidden state)."""
+        prob, hidden = self.session.run(None, {"features": features.reshape(1, -1), "hidden": hidden})
+        return float(prob[0]), hidden
+
     def fall_prob(self, features: np.ndarray) -> np.ndarray:
-        hidden = np.zeros((1, 1, self.state_size), dtype=np.float32)
+        """fall_prob [T] of one episode [T, 63], streamed step by step from a zero state."""
+        hidden = self.initial_hidden()
         out = np.empty(len(features), dtype=np.float32)
         for t, row in enumerate(features):
-            prob, hidden = self.session.run(None, {"features": row[None], "hidden": hidden})
-            out[t] = prob[0]
+            out[t], hidden = self.step(row, hidden)
         return out
 
     def default_threshold(self) -> float:
@@ -309,15 +318,24 @@ def sample_init(
             raise FalldataError("the robot model differs from the one the dataset was generated with")
         predictor = StreamingPredictor(predictor_run)
         threshold = predictor.default_threshold() if threshold is None else threshold
-        candidates = stage_two_candidates(dataset, robot, predictor, threshold,
-                                          policy.contract.default_joint_pos, max_per_episode)
+        episodes = dataset.episodes()
+        label, total = "sample-init (falling episodes)", int((episodes["valid"] & episodes["fell"]).sum())
+
+        def make_candidates(advance):
+            return stage_two_candidates(dataset, robot, predictor, threshold, policy.contract.default_joint_pos,
+                                        max_per_episode, progress=lambda: advance(1))
         source = {"dataset": str(Path(dataset_dir).absolute()), "config_hash": dataset.manifest["config_hash"],
                   "predictor_run": str(Path(predictor_run).absolute()), "threshold": threshold,
                   "policy": dataset.manifest["policy"]["name"]}
     else:
         policy = NominalPolicy("ppo")
         robot = build_robot(policy.contract)
-        candidates = stage_one_candidates(robot, n_states, seed, policy.contract.default_joint_pos)
+        label, total = "sample-init (stage 1 states)", n_states
+
+        def make_candidates(advance):
+            for candidate in stage_one_candidates(robot, n_states, seed, policy.contract.default_joint_pos):
+                advance(1)
+                yield candidate
         source = {"seed": seed, "sampler": asdict(StageOneConfig()), "policy": "ppo"}
 
     adjacent = adjacent_bodies(robot.model)
@@ -325,21 +343,22 @@ def sample_init(
     rejected = {REJECT_PENETRATION: 0, REJECT_SELF_COLLISION: 0}
     offered = 0
     models: dict[tuple[str, int], mujoco.MjModel] = {}
-    for candidate in candidates:
-        offered += 1
-        time_s = candidate.provenance["time_s"]
-        key = (candidate.factors_json, len(model_edits(candidate.factors_json, time_s)))
-        if key not in models:
-            models[key] = episode_model(robot, candidate.factors_json, time_s)
-        model = models[key]
-        data = restore_step(model, candidate.physics_state)
-        reason = rejection_reason(model, data, adjacent, validity)
-        if reason is None:
-            kept.append(candidate)
-        else:
-            rejected[reason] += 1
-        if len(models) > 16:
-            models.clear()
+    with counter(label, total, progress) as advance:
+        for candidate in make_candidates(advance):
+            offered += 1
+            time_s = candidate.provenance["time_s"]
+            key = (candidate.factors_json, len(model_edits(candidate.factors_json, time_s)))
+            if key not in models:
+                models[key] = episode_model(robot, candidate.factors_json, time_s)
+            model = models[key]
+            data = restore_step(model, candidate.physics_state)
+            reason = rejection_reason(model, data, adjacent, validity)
+            if reason is None:
+                kept.append(candidate)
+            else:
+                rejected[reason] += 1
+            if len(models) > 16:
+                models.clear()
     if not kept:
         raise FalldataError(f"no valid initial state among {offered} offered ({rejected})")
 

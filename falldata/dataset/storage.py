@@ -9,6 +9,7 @@ sees a half-written file under its final name.
 
 from __future__ import annotations
 
+import json
 import uuid
 from pathlib import Path
 
@@ -71,6 +72,9 @@ class Storage:
         except BaseException:
             self._delete_quietly(temp)
             raise
+
+    def write_json(self, relative: str, payload: dict) -> None:
+        self.write_atomic(relative, (json.dumps(payload, indent=2) + "\n").encode())
 
     def delete(self, relative: str) -> None:
         self._delete_quietly(self.path(relative))
