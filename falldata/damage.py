@@ -433,6 +433,37 @@ def summarise(trials: Sequence[DamageMetrics]) -> dict:
     return out
 
 
+def paired_difference(reference: np.ndarray, other: np.ndarray, resamples: int = 2000, seed: int = 0) -> dict:
+    """Mean of other - reference over the same states, with a 95% bootstrap interval.
+
+    Trials of two controllers from the same init states are paired: the state's own
+    severity cancels in the difference, so the interval is much tighter than the two
+    std columns suggest. Percentile bootstrap over states, `resamples` draws, fixed seed.
+    """
+    reference, other = np.asarray(reference, dtype=np.float64), np.asarray(other, dtype=np.float64)
+    if reference.shape != other.shape or reference.ndim != 1 or len(reference) == 0:
+        raise FalldataError("paired trials must be two equally long, non-empty series")
+    delta = other - reference
+    rng = np.random.default_rng(seed)
+    means = delta[rng.integers(0, len(delta), size=(resamples, len(delta)))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return {"mean": float(delta.mean()), "ci95": [float(low), float(high)]}
+
+
+def format_paired_table(reference: str, paired: Mapping[str, dict]) -> str:
+    """Markdown: per controller, the paired mean difference to `reference` [95% CI] per column."""
+    header = f"| method - {reference} | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (len(TABLE_COLUMNS) + 1)]
+    for method, columns in paired.items():
+        cells = []
+        for name, _ in TABLE_COLUMNS:
+            d = columns[name]
+            scale, unit = (100.0, " pp") if name == "illegal_contact" else (1.0, "")
+            cells.append(f"{scale * d['mean']:+.4g}{unit} [{scale * d['ci95'][0]:+.3g}, {scale * d['ci95'][1]:+.3g}]")
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def format_table(summaries: Mapping[str, dict]) -> str:
     """The paper's table as Markdown: one row per method (name -> summarise(...))."""
     header = "| method | n | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"

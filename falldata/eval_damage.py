@@ -3,11 +3,14 @@
 Each trial switches to the controller at the init state and runs the paper's protective
 episode (40 control steps at 50 Hz, PD at 200 Hz); the metrics are falldata.damage's.
 Trials run in worker processes (each builds the robot once); results are the paper's
-table, one row per controller, as Markdown and JSON.
+table, one row per controller, as Markdown and JSON, every trial in `trials.parquet`, and,
+with two or more controllers, each one's paired difference to the first (same states,
+95% bootstrap interval).
 """
 
 from __future__ import annotations
 
+import io
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -15,9 +18,13 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from falldata.controllers import BASELINES, OnnxController, make_baseline, rollout_protective_episode
-from falldata.damage import DamageAccumulator, DamageLayout, format_table, summarise
+from falldata.damage import (
+    TABLE_COLUMNS, DamageAccumulator, DamageLayout, format_paired_table, format_table, paired_difference, summarise,
+)
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
 from falldata.errors import FalldataError
 from falldata.init_states import open_init_states
@@ -89,6 +96,7 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
     chunk = max(1, min(32, n // (4 * workers) or 1))
     batches = [rows[i: i + chunk] for i in range(0, n, chunk)]
     summaries: dict[str, dict] = {}
+    per_controller: dict[str, list[dict]] = {}
     context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     with counter("eval-damage", n * len(controllers), progress) as advance, ProcessPoolExecutor(
             max_workers=workers, mp_context=context, initializer=_init_worker,
@@ -99,11 +107,31 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
                 trials.extend(result)
                 advance(len(result))
             summaries[name] = summarise([_Metrics(t) for t in trials])
+            per_controller[name] = trials
     out_dir = Path(out_dir) if out_dir else Path(init_dir) / "eval"
+    reference = controllers[0]
+    paired = {name: {column: paired_difference([t[column] for t in per_controller[reference]],
+                                               [t[column] for t in trials])
+                     for column, _ in TABLE_COLUMNS}
+              for name, trials in per_controller.items() if name != reference}
     table = format_table(summaries)
+    if paired:
+        table += "\n\nPaired differences (same states; mean [95% bootstrap interval]):\n\n"
+        table += format_paired_table(reference, paired)
+    atomic_write_bytes(out_dir / "trials.parquet", _trials_parquet(per_controller))
     atomic_write_bytes(out_dir / "damage.md", (table + "\n").encode())
-    atomic_write_json(out_dir / "damage.json", {"n_states": n, "controllers": summaries})
-    return {"table": table, "summaries": summaries, "n_states": n, "out_dir": str(out_dir)}
+    atomic_write_json(out_dir / "damage.json", {"n_states": n, "controllers": summaries, "reference": reference,
+                                                "paired_vs_reference": paired})
+    return {"table": table, "summaries": summaries, "paired": paired, "n_states": n, "out_dir": str(out_dir)}
+
+
+def _trials_parquet(per_controller: dict[str, list[dict]]) -> bytes:
+    """One row per (controller, state): `controller`, `state_index` and every scalar metric."""
+    rows = [{"controller": name, "state_index": i, **trial}
+            for name, trials in per_controller.items() for i, trial in enumerate(trials)]
+    buffer = io.BytesIO()
+    pq.write_table(pa.Table.from_pylist(rows), buffer)
+    return buffer.getvalue()
 
 
 class _Metrics:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from falldata.damage import (
-    DamageAccumulator, DamageLayout, adjacent_bodies, contact_forces, format_table, summarise,
+    DamageAccumulator, DamageLayout, adjacent_bodies, contact_forces, format_table, paired_difference, summarise,
 )
 from falldata.errors import FalldataError
 
@@ -280,3 +280,16 @@ def test_bad_use_is_a_falldata_error():
         DamageAccumulator(DamageLayout.from_model(model), model).metrics()
     with pytest.raises(FalldataError, match="no trials"):
         summarise([])
+
+
+def test_paired_difference_interval_covers_a_known_shift_and_is_tighter_than_unpaired():
+    rng = np.random.default_rng(3)
+    severity = rng.normal(3000.0, 1000.0, 500)             # per-state severity, shared by both controllers
+    reference = severity + rng.normal(0.0, 50.0, 500)
+    other = severity - 100.0 + rng.normal(0.0, 50.0, 500)  # 100 N better on every state, up to noise
+    d = paired_difference(reference, other)
+    assert d["ci95"][0] < -100.0 < d["ci95"][1] and d["ci95"][1] < 0.0
+    assert d["ci95"][1] - d["ci95"][0] < 30.0             # unpaired, the 1 kN spread would give ~250 N
+    assert paired_difference(reference, other) == d       # fixed seed
+    with pytest.raises(FalldataError):
+        paired_difference(reference, other[:10])

@@ -7,6 +7,7 @@ import shutil
 
 import mujoco
 import numpy as np
+import polars as pl
 import pytest
 
 from falldata.damage import adjacent_bodies
@@ -105,6 +106,19 @@ def test_eval_damage_rows_and_bad_input(trained_small, tmp_path):
         assert summary["n_trials"] == min(6, open_init_states(init).manifest["counts"]["kept"])
         assert summary["max_contact_force_n"]["mean"] > 0          # every trial hits the ground
     assert (init / "eval" / "damage.md").read_text().count("|") > 10
+    trials = pl.read_parquet(init / "eval" / "trials.parquet")
+    n = result["n_states"]
+    assert trials.height == 2 * n and trials["state_index"].to_list() == 2 * list(range(n))
+    for name in ("nominal", "damping"):        # the table's means are the trials' means
+        rows = trials.filter(pl.col("controller") == name)
+        assert rows["max_contact_force_n"].mean() == pytest.approx(
+            result["summaries"][name]["max_contact_force_n"]["mean"])
+    delta = result["paired"]["damping"]["max_contact_force_n"]          # damping - nominal, state by state
+    by = {name: trials.filter(pl.col("controller") == name)["max_contact_force_n"].to_numpy()
+          for name in ("nominal", "damping")}
+    assert delta["mean"] == pytest.approx(float((by["damping"] - by["nominal"]).mean()))
+    assert delta["ci95"][0] <= delta["mean"] <= delta["ci95"][1]
+    assert "Paired differences" in (init / "eval" / "damage.md").read_text()
     with pytest.raises(FalldataError, match="unknown controller"):
         eval_damage(init, ["bogus"])
     not_onnx = tmp_path / "x.onnx"
