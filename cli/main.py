@@ -287,7 +287,9 @@ def eval_damage_cmd(
 ) -> None:
     """The paper's damage table (tau, f_joint, f_contact, J, N_illegal, N_limit, R_torque) per controller.
 
-    Each trial runs 40 control steps at 50 Hz (PD at 200 Hz) from an init state.
+    Each trial runs 40 control steps at 50 Hz (PD at 200 Hz) from an init state. With several
+    controllers, each is also compared with the first on the same states (paired mean
+    difference, 95% bootstrap interval). Every trial is kept in OUT/trials.parquet.
     """
     from falldata.eval_damage import eval_damage
 
@@ -295,7 +297,7 @@ def eval_damage_cmd(
         _fail("--limit must be positive")
     result = _run(eval_damage, init_dir, controller, workers, limit, robot_xml, out, progress=sys.stderr.isatty())
     typer.echo(result["table"])
-    typer.echo(f"wrote {result['out_dir']}/damage.md and damage.json ({result['n_states']} states)")
+    typer.echo(f"wrote {result['out_dir']}/damage.md, damage.json and trials.parquet ({result['n_states']} states)")
 
 
 @app.command()
@@ -337,12 +339,18 @@ def train_policy_cmd(
     workers: int = typer.Option(1, "--workers", help="Processes stepping the envs."),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Wall-clock budget; stops at a checkpoint."),
     seed: int = typer.Option(0, "--seed"),
+    leg_waist_kd: float = typer.Option(
+        10.0, "--leg-waist-kd", min=0.0,
+        help="PD damping kd of the 15 leg and waist joints while the policy acts (N*m*s/rad; 10 = damping "
+             "mode's). Every other gain stays the nominal walking policy's; the ONNX carries them all."),
 ) -> None:
     """Train the protective policy with PPO (rsl_rl, asymmetric actor-critic) and export its ONNX actor."""
+    from policy.config import EnvConfig
     from policy.train import train_policy
 
     result = _run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
-                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes)
+                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes,
+                  env_config=EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd))
     typer.echo(f"{result['run_dir']}: {result['iterations_done']} iterations, {result['env_steps']} env steps in "
                f"{result['wall_s']:.0f} s ({result['env_steps_per_s']:.0f}/s); actor: {result['onnx']}")
 

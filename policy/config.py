@@ -60,6 +60,12 @@ class RewardWeights:
     joint_vel: float = -1e-4        # per (rad/s)^2, summed
     joint_acc: float = -1e-7        # per (rad/s^2)^2, summed
     action_rate: float = -0.01      # per (action unit)^2, summed
+    #: falldata's addition to the paper's terms: the largest part force of the step, unweighted
+    #: by vulnerability (kN beyond RewardConfig.peak_force_threshold_n). With w_s = 1000 on
+    #: head and hands the paper's r_contact is all about those parts: a torso landing at
+    #: 3.5 kN on w_s = 0.5 costs ~1/2000 of a hand strike, too little for PPO to learn from
+    #: under the hand strikes' variance. This term is what eval-damage's f_contact measures.
+    peak_contact: float = -6.0
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,9 @@ class RewardConfig:
     #: f_joint threshold per link (N). The G1's per-joint mechanical load ratings are not
     #: public; one threshold for every joint stands in, ~5x the robot's weight (35 kg * g).
     joint_force_threshold_n: float = 1700.0
+    #: peak_contact penalises the largest part force beyond this: the robot's weight (35 kg * g),
+    #: what the ground must carry anyway once the robot lies still.
+    peak_force_threshold_n: float = 343.0
     soft_limit_fraction: float = 0.95              # joint_limit penalises beyond this share of the range
     #: The step reward is clipped below at -clip_per_step: a solver artifact (a one-step
     #: force spike of many kN) must not swamp the value function's scale.
@@ -83,6 +92,14 @@ class EnvConfig:
     num_envs: int = 64
     episode_steps: int = 40                         # paper: fixed episode length (50 Hz)
     action_scale: float = 0.25                      # target = default + scale * action (rad)
+    #: PD damping kd of the leg and waist joints while the protective policy acts
+    #: (N*m*s/rad); their stiffness kp, and both gains of the arms, stay the nominal walking
+    #: policy's. 10 is damping mode's kd: holding the switch pose with nominal kp and kd = 10
+    #: lands as softly as damping mode, the nominal kd (0.9-6.3) ~10% harder (README,
+    #: "Protective policy"). The arms keep their nominal kd = 0.9-1.1: at kd = 10 their
+    #: kp = 14 moves them with a 0.7 s time constant, too slow to keep the hands off the
+    #: ground within a 0.8 s episode. None: nominal kd everywhere.
+    leg_waist_kd_nms_per_rad: float | None = 10.0
     #: Share of episodes whose initial observation history is the init state's stored
     #: frames (real pre-switch frames for dataset states); the rest fill the history with
     #: the switch frame, as falldata.controllers.OnnxController does at deployment.

@@ -4,8 +4,9 @@ One MjModel copy per env (domain randomisation edits it). A control step is 50 H
 action (29) becomes joint position targets target = q_default + action_scale * a with a
 bounded so that every target lies inside the joint's position range (the same bound is
 inside the exported ONNX graph, see policy/export.py), then 4 sim steps of 5 ms with the
-robot's torque PD (200 Hz). Episodes are the paper's fixed 40 control steps from an
-init state; the episode end is terminal (the fall is over: no bootstrap). Envs are
+robot's torque PD (200 Hz): the nominal gains, except damping mode's kd = 10 on the legs
+and waist (EnvConfig.leg_waist_kd_nms_per_rad; the exported ONNX carries the gains). Episodes are the
+paper's fixed 40 control steps from an init state; the episode end is terminal (the fall is over: no bootstrap). Envs are
 stepped in a Python loop, split over `threads` worker threads (mj_step releases the GIL).
 """
 
@@ -36,7 +37,7 @@ from policy.init_sets import InitPool
 from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, noisy_frame
 from policy.randomization import apply_randomization, sample_randomization
 from policy.rewards import (
-    REWARD_TERMS, ControlSample, impact_penalties, measure_substep, regulation_penalties, reward_spec, weight_vector,
+    IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_substep, regulation_penalties, reward_spec, weight_vector,
 )
 from policy.vulnerability import contact_parts
 
@@ -46,7 +47,15 @@ MODEL_FIELDS = (
     "hfield_data", "actuator_gainprm", "actuator_biasprm", "body_ipos", "body_mass", "geom_friction",
     "geom_solref", "pair_friction", "pair_solref", "jnt_range",
 )
-N_IMPACT = 3
+N_IMPACT = len(IMPACT_TERMS)
+
+
+ARM_JOINT_WORDS = ("shoulder", "elbow", "wrist")
+
+
+def leg_and_waist_joints(robot: RobotModel) -> np.ndarray:
+    """[J] bool: the joints that are not arm joints (by MuJoCo joint name)."""
+    return np.array([not any(word in name for word in ARM_JOINT_WORDS) for name in robot.joint_names])
 
 
 def action_bounds(robot: RobotModel, default_q: np.ndarray, action_scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -86,6 +95,8 @@ class FallEnv:
         self.device = "cpu"
         self.default_q = default_joint_pos(robot)
         self.kp, self.kd = nominal_gains(robot)
+        if config.leg_waist_kd_nms_per_rad is not None:
+            self.kd = np.where(leg_and_waist_joints(robot), config.leg_waist_kd_nms_per_rad, self.kd)
         self.ids = actuator_ids(robot, robot.model)
         self.joint_ids = np.array([mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in robot.joint_names])
         self.root_body = mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_BODY, ROOT_BODY)

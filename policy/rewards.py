@@ -1,6 +1,8 @@
 """Damage-aware reward (paper: "Damage-Aware Reward"): one small function per term.
 
-r_total = r_impact + r_regulation, r_impact = w_c r_contact + w_j r_joint + w_e r_torque.
+r_total = r_impact + r_regulation, r_impact = w_c r_contact + w_j r_joint + w_e r_torque,
+plus one term of falldata's own, r_peak_contact (the unweighted largest part force; see
+config.RewardWeights.peak_contact for why).
 Every term returns a penalty >= 0 per env; the (negative) weights are
 config.RewardWeights. Impact terms are measured after every 5 ms sim step from
 falldata.damage's per-step quantities and the control step keeps the largest of its 4
@@ -36,13 +38,15 @@ class RewardSpec:
     soft_high: np.ndarray                 # [J] rad
     alpha: float
     force_unit_n: float
+    peak_force_threshold_n: float
 
 
 def reward_spec(layout: DamageLayout, parts: ContactParts, config: RewardConfig) -> RewardSpec:
     low, high = layout.joint_range[:, 0], layout.joint_range[:, 1]
     mid, half = 0.5 * (low + high), 0.5 * (high - low) * config.soft_limit_fraction
     return RewardSpec(parts, layout, np.full(len(layout.link_body_ids), config.joint_force_threshold_n),
-                      mid - half, mid + half, config.contact_alpha, config.force_unit_n)
+                      mid - half, mid + half, config.contact_alpha, config.force_unit_n,
+                      config.peak_force_threshold_n)
 
 
 # -- what a sim step gives ---------------------------------------------------------------------
@@ -92,6 +96,13 @@ def r_contact(s: SubstepSample, spec: RewardSpec) -> float:
     return float(excess.mean() + spec.alpha * excess.max())
 
 
+def r_peak_contact(s: SubstepSample, spec: RewardSpec) -> float:
+    """[max over in-contact parts of f - f_threshold]_+ (kN), every part alike (not in the paper)."""
+    if not s.part_active.any():
+        return 0.0
+    return float(max(s.part_force_n[s.part_active].max() - spec.peak_force_threshold_n, 0.0) / spec.force_unit_n)
+
+
 def r_joint(s: SubstepSample, spec: RewardSpec) -> float:
     """sum over joints of [f_joint - f_thresh]_+ (kN)."""
     return float(np.maximum(s.joint_reaction_n - spec.joint_force_threshold_n, 0.0).sum() / spec.force_unit_n)
@@ -129,7 +140,7 @@ def r_action_rate(c: ControlSample, spec: RewardSpec) -> float:
 
 
 IMPACT_TERMS: dict[str, Callable[[SubstepSample, RewardSpec], float]] = {
-    "contact": r_contact, "joint": r_joint, "torque": r_torque,
+    "contact": r_contact, "joint": r_joint, "torque": r_torque, "peak_contact": r_peak_contact,
 }
 REGULATION_TERMS: dict[str, Callable[[ControlSample, RewardSpec], float]] = {
     "joint_limit": r_joint_limit, "joint_vel": r_joint_vel, "joint_acc": r_joint_acc, "action_rate": r_action_rate,

@@ -14,18 +14,18 @@ import numpy as np
 import pytest
 import torch
 
-from falldata.controllers import OnnxController, PROTECTIVE_OBS_DIM, default_joint_pos
+from falldata.controllers import OnnxController, PROTECTIVE_OBS_DIM, default_joint_pos, nominal_gains
 from falldata.damage import DamageLayout
 from falldata.features import PHYSICS_STATE_SPEC
 from policy.config import EnvConfig, NoiseConfig, PPOConfig, RandomizationConfig, RewardConfig
-from policy.env import FallEnv
+from policy.env import FallEnv, leg_and_waist_joints
 from policy.export import export_actor
 from policy.init_sets import stage_one_pool
 from policy.observations import CRITIC_DIM
 from policy.randomization import restitution_to_damping_ratio
 from policy.rewards import (
     GRAVITY_M_S2, ControlSample, SubstepSample, measure_substep, r_action_rate, r_contact, r_joint,
-    r_joint_acc, r_joint_limit, r_joint_vel, r_torque, reward_spec,
+    r_joint_acc, r_joint_limit, r_joint_vel, r_peak_contact, r_torque, reward_spec,
 )
 from policy.scene import capsule_scene_with_floor_pairs, stage_robot
 from policy.vulnerability import contact_parts
@@ -107,6 +107,20 @@ def test_contact_term_is_sensitivity_weighted_excess_force(boxes):
     crate = 0.5 * (500.0 - parts.mass_kg[i["crate"]] * GRAVITY_M_S2) / 1000.0
     assert r_contact(s, spec) == pytest.approx((head + crate) / 2 + 0.3 * head)
     assert r_contact(SubstepSample(force, np.zeros_like(active), np.zeros(1), np.zeros(1)), spec) == 0.0
+
+
+def test_peak_contact_term_is_the_largest_part_force_beyond_the_threshold_whatever_its_weight(boxes):
+    _, _, parts, spec = boxes
+    i = {n: k for k, n in enumerate(parts.names)}
+    force = np.zeros(len(parts.names))
+    force[i["head"]], force[i["crate"]] = 300.0, 2500.0          # the low-weight crate carries the peak
+    s = SubstepSample(force, force > 0, np.zeros(1), np.zeros(1))
+    assert spec.peak_force_threshold_n == 343.0
+    assert r_peak_contact(s, spec) == pytest.approx((2500.0 - 343.0) / 1000.0)
+    force[i["crate"]] = 200.0                                      # every part below the threshold
+    assert r_peak_contact(SubstepSample(force, force > 0, np.zeros(1), np.zeros(1)), spec) == 0.0
+    force[i["crate"]] = 5000.0                                     # a force on a part not in contact is ignored
+    assert r_peak_contact(SubstepSample(force, np.zeros_like(force, bool), np.zeros(1), np.zeros(1)), spec) == 0.0
 
 
 def test_resting_bodies_cost_nothing_and_adjacent_contact_is_filtered(boxes):
@@ -198,6 +212,8 @@ def test_domain_randomisation_stays_within_the_table(capsule_robot, pool):
         assert np.all(np.abs(offset[:2]) <= 0.05) and abs(offset[2]) <= 0.01
         assert np.all((r.kp_scale >= 0.7) & (r.kp_scale <= 1.5)) and np.all((r.kd_scale >= 0.5) & (r.kd_scale <= 3.0))
         np.testing.assert_allclose(m.actuator_gainprm[env.ids, 0], env.kp * r.kp_scale)
+        legs = leg_and_waist_joints(capsule_robot)                  # damping mode's kd = 10 on legs and waist
+        np.testing.assert_allclose(m.actuator_biasprm[env.ids, 2], -np.where(legs, 10.0, env.kd) * r.kd_scale)
         assert np.abs(m.jnt_range[env.joint_ids] - base.jnt_range[env.joint_ids]).max() < 0.2
     assert restitution_to_damping_ratio(0.0) == 1.0
     assert restitution_to_damping_ratio(0.5) == pytest.approx(0.2155, abs=1e-3)
@@ -228,6 +244,11 @@ def test_exported_onnx_acts_like_the_torch_actor_under_the_contract(capsule_robo
     assert np.all(command.target_rad >= capsule_robot.joint_range[:, 0] - 1e-6)
     assert np.all(command.target_rad <= capsule_robot.joint_range[:, 1] + 1e-6)
     np.testing.assert_array_equal(command.kp_nm_per_rad, env.kp)
+    legs, nominal_kd = leg_and_waist_joints(capsule_robot), nominal_gains(capsule_robot)[1]
+    assert legs.sum() == 15                                          # 12 leg + 3 waist joints; 14 arm joints
+    np.testing.assert_array_equal(command.kd_nms_per_rad, np.where(legs, 10.0, nominal_kd))  # the env's kd, via ONNX
+    nominal_env = FallEnv(replace(quiet_config(), leg_waist_kd_nms_per_rad=None), pool, capsule_robot)
+    np.testing.assert_array_equal(nominal_env.kd, nominal_kd)
 
 
 def test_one_ppo_update_changes_the_actor(capsule_robot, pool, tmp_path):
@@ -241,3 +262,24 @@ def test_one_ppo_update_changes_the_actor(capsule_robot, pool, tmp_path):
     after = list(runner.alg.get_policy().mlp.parameters())
     assert any(not torch.equal(a, b) for a, b in zip(after, before))
     assert list(tmp_path.glob("events.out.tfevents.*")) and list(tmp_path.glob("model_*.pt"))
+
+
+def test_train_policy_cli_exports_the_gains_it_trained_with(capsule_robot, tmp_path):
+    import json
+
+    import onnx
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["train-policy", "--out", str(out), "--stage", "1", "--iterations", "1",
+                                      "--envs", "2", "--leg-waist-kd", "5"])
+    assert result.exit_code == 0, result.output
+    meta = {p.key: json.loads(p.value) for p in onnx.load(str(out / "policy.onnx")).metadata_props}
+    legs, nominal_kd = leg_and_waist_joints(capsule_robot), nominal_gains(capsule_robot)[1]
+    np.testing.assert_allclose(meta["kd"], np.where(legs, 5.0, nominal_kd))
+    np.testing.assert_allclose(meta["kp"], nominal_gains(capsule_robot)[0])
+    assert json.loads((out / "config.json").read_text())["env"]["leg_waist_kd_nms_per_rad"] == 5.0
+    bad = CliRunner().invoke(app, ["train-policy", "--out", str(tmp_path / "bad"), "--leg-waist-kd", "-1"])
+    assert bad.exit_code != 0 and not (tmp_path / "bad").exists()
