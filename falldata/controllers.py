@@ -12,7 +12,7 @@ Baselines (paper, Table "Qualitative evaluations"):
 - `nominal`: the walking policy simply continues;
 - `default-pose`: hold DEFAULT_POSE (below) with the nominal gains;
 - `damping`: kp ~ 0 (1e-5), kd = 10, target = q at the switch, zero target velocity.
-`OnnxController` runs an exported protective policy (placeholder contract, see there).
+`OnnxController` runs an exported protective policy (observation contract, see there).
 """
 
 from __future__ import annotations
@@ -210,9 +210,9 @@ def make_baseline(name: str, policy: NominalPolicy | None = None, **nominal_opti
 
 
 # -- exported protective policy ---------------------------------------------------------------
-#: PLACEHOLDER observation contract of the protective policy: no protective policy exists in
-#: this repository yet, so this follows the paper's actor inputs and must be reconciled with
-#: the training code once it does. Per frame, in this order (unscaled SI units):
+#: Observation contract of the protective policy: the paper's actor inputs, what policy/
+#: (observations.py) trains on and policy/export.py writes. Per frame, in this order
+#: (unscaled SI units):
 #: pelvis roll/pitch (2, rad, world frame), base angular velocity (3, rad/s, pelvis frame),
 #: projected gravity (3), q - q_default (29, rad), dq (29, rad/s), previous action (29);
 #: PROTECTIVE_HISTORY frames concatenated oldest first, the history filled with the switch
@@ -230,7 +230,7 @@ PROTECTIVE_ACTION_DIM = 29
 
 
 class OnnxController:
-    """An exported protective policy (ONNX) under the placeholder contract above."""
+    """An exported protective policy (ONNX) under the contract above."""
 
     name = "onnx"
 

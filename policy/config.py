@@ -65,6 +65,8 @@ class RewardWeights:
     #: head and hands the paper's r_contact is all about those parts: a torso landing at
     #: 3.5 kN on w_s = 0.5 costs ~1/2000 of a hand strike, too little for PPO to learn from
     #: under the hand strikes' variance. This term is what eval-damage's f_contact measures.
+    #: -6: fine-tuning at -1 and then -3 left the held-out f_contact above damping mode's
+    #: (policy/pretrained/README.md).
     peak_contact: float = -6.0
 
 

@@ -12,7 +12,7 @@ import pytest
 from falldata.controllers import (
     BASELINES, DAMPING_KD_NMS_PER_RAD, DAMPING_KP_NM_PER_RAD, PROTECTIVE_HISTORY, PROTECTIVE_OBS_DIM,
     DampingController, DefaultPoseController, NominalController, OnnxController, actuator_ids,
-    apply_pd_command, default_joint_pos, default_pose, make_baseline, rollout_protective_episode,
+    apply_pd_command, default_joint_pos, default_pose, make_baseline, nominal_gains, rollout_protective_episode,
 )
 from falldata.damage import DamageAccumulator, DamageLayout, format_table, summarise
 from falldata.dataset.reader import open_dataset
@@ -193,6 +193,27 @@ def test_baselines_from_falling_states_measure_plausible_damage(g1, g1_policy, f
             assert 0.0 < m.max_joint_reaction_force_n < 1e5 and 0.0 < m.max_joint_torque_nm < 1e4, name
             assert m.max_torque_ratio > 0.0 and 0 <= m.max_joint_limit_violations <= g1.n_joints
     print("\n" + format_table({name: summarise(trials) for name, trials in results.items()}))
+
+
+def test_pretrained_protective_policy_carries_its_gains_and_lands_the_falling_states(g1, falling_states):
+    from policy.config import POLICY_DIR
+    from policy.env import leg_and_waist_joints
+
+    controller = OnnxController(POLICY_DIR / "pretrained" / "policy.onnx")
+    kp, kd = nominal_gains(g1)
+    robot_weight_n = g1.body_mass.sum() * 9.81
+    for _, state, _ in falling_states:
+        model, data = _restore(g1, state)
+        controller.reset(model, data, g1)
+        command = controller.targets_and_gains(model, data, g1)
+        np.testing.assert_allclose(command.kp_nm_per_rad, kp)           # documented in policy/pretrained/README.md
+        np.testing.assert_allclose(command.kd_nms_per_rad, np.where(leg_and_waist_joints(g1), 10.0, kd))
+        assert np.all(command.target_rad >= g1.joint_range[:, 0] - 1e-6)
+        assert np.all(command.target_rad <= g1.joint_range[:, 1] + 1e-6)
+        model, data = _restore(g1, state)
+        m = rollout_protective_episode(g1, model, data, controller)
+        assert robot_weight_n < m.max_contact_force_n < 50 * robot_weight_n
+        assert m.max_torque_ratio > 0.0 and np.isfinite(m.max_joint_torque_nm)
 
 
 def test_g1_layout_protects_head_and_hands(g1):
