@@ -5,9 +5,10 @@ action (29) becomes joint position targets target = q_default + action_scale * a
 bounded so that every target lies inside the joint's position range (the same bound is
 inside the exported ONNX graph, see policy/export.py), then 4 sim steps of 5 ms with the
 robot's torque PD (200 Hz): the nominal gains, except damping mode's kd = 10 on the legs
-and waist (EnvConfig.leg_waist_kd_nms_per_rad; the exported ONNX carries the gains). Episodes are the
-paper's fixed 40 control steps from an init state; the episode end is terminal (the fall is over: no bootstrap). Envs are
-stepped in a Python loop, split over `threads` worker threads (mj_step releases the GIL).
+and waist (EnvConfig.leg_waist_kd_nms_per_rad; the exported ONNX carries the gains).
+Episodes are the paper's fixed 40 control steps from an init state; the episode end is
+terminal (the fall is over: no bootstrap). Envs are stepped in a Python loop, split over
+`threads` worker threads (mj_step releases the GIL).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ from policy.init_sets import InitPool
 from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, noisy_frame
 from policy.randomization import apply_randomization, sample_randomization
 from policy.rewards import (
-    IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_substep, regulation_penalties, reward_spec, weight_vector,
+    IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_substep, regulation_penalties, reward_spec,
+    weight_vector,
 )
 from policy.vulnerability import contact_parts
 
@@ -48,9 +50,7 @@ MODEL_FIELDS = (
     "geom_solref", "pair_friction", "pair_solref", "jnt_range",
 )
 N_IMPACT = len(IMPACT_TERMS)
-
-
-ARM_JOINT_WORDS = ("shoulder", "elbow", "wrist")
+ARM_JOINT_WORDS = ("shoulder", "elbow", "wrist")         # the 14 arm joints' names contain one of these
 
 
 def leg_and_waist_joints(robot: RobotModel) -> np.ndarray:
