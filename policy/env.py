@@ -24,7 +24,8 @@ import torch
 from tensordict import TensorDict
 
 from falldata.controllers import (
-    PROTECTIVE_ACTION_DIM, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, actuator_ids, default_joint_pos, nominal_gains,
+    PROTECTIVE_ACTION_DIM, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, PdCommand, actuator_ids, apply_pd_gains,
+    default_joint_pos, nominal_gains,
 )
 from falldata.damage import DamageLayout
 from falldata.errors import FalldataError
@@ -153,10 +154,8 @@ class FallEnv:
         r = sample_randomization(rng, self.config.randomization, self.num_actions)
         apply_randomization(model, r, self.root_body, self.joint_ids)
         self.randomizations[k] = r
-        kp, kd = self.kp * r.kp_scale, self.kd * r.kd_scale     # falldata.controllers.apply_pd_command
-        model.actuator_gainprm[self.ids, 0] = kp
-        model.actuator_biasprm[self.ids, 1] = -kp
-        model.actuator_biasprm[self.ids, 2] = -kd
+        # gains only: the target (ctrl) is the action's, written at every step
+        apply_pd_gains(model, self.ids, PdCommand(self.default_q, self.kp * r.kp_scale, self.kd * r.kd_scale))
         mujoco.mj_resetData(model, data)
         mujoco.mj_setState(model, data, self.pool.physics_state[index], PHYSICS_STATE_SPEC)
         mujoco.mj_forward(model, data)
