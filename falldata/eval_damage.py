@@ -10,7 +10,6 @@ with two or more controllers, each one's paired difference to the first (same st
 
 from __future__ import annotations
 
-import io
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -19,13 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from falldata.controllers import BASELINES, OnnxController, make_baseline, rollout_protective_episode
 from falldata.damage import (
     TABLE_COLUMNS, DamageAccumulator, DamageLayout, format_paired_table, format_table, paired_difference, summarise,
 )
-from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
+from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
 from falldata.errors import FalldataError
 from falldata.init_states import open_init_states
 from falldata.nominal import NominalPolicy
@@ -129,9 +127,7 @@ def _trials_parquet(per_controller: dict[str, list[dict]]) -> bytes:
     """One row per (controller, state): `controller`, `state_index` and every scalar metric."""
     rows = [{"controller": name, "state_index": i, **trial}
             for name, trials in per_controller.items() for i, trial in enumerate(trials)]
-    buffer = io.BytesIO()
-    pq.write_table(pa.Table.from_pylist(rows), buffer)
-    return buffer.getvalue()
+    return parquet_bytes(pa.Table.from_pylist(rows))
 
 
 class _Metrics:

@@ -36,7 +36,6 @@ Relabelling with the same inputs rewrites byte-identical files (no timestamps ar
 from __future__ import annotations
 
 import hashlib
-import io
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +45,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from falldata import __version__
-from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, read_json
+from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes, read_json
 from falldata.dataset.reader import Dataset, open_dataset
 from falldata.errors import FalldataError
 
@@ -155,12 +154,6 @@ class LabelSummary:
     episodes: dict[str, int]        # episodes per status
 
 
-def _parquet_bytes(table: pa.Table) -> bytes:
-    sink = io.BytesIO()
-    pq.write_table(table, sink, compression="zstd", compression_level=3)
-    return sink.getvalue()
-
-
 def _check_name(name: str) -> None:
     if not _NAME.match(name or ""):
         raise FalldataError(f"bad label set name {name!r}: use letters, digits and _ . = + - (no slashes)")
@@ -209,7 +202,7 @@ def label_dataset(dataset_dir: Path, t1: str = DEFAULT_T1, t2: str = DEFAULT_T2,
         ("impact_time_s", pa.float64()), ("t1_s", pa.float64()), ("t2_s", pa.float64()),
         ("n_safe", pa.int64()), ("n_ambiguous", pa.int64()), ("n_falling", pa.int64()), ("n_excluded", pa.int64()),
     ]))
-    labels_bytes, episodes_bytes = _parquet_bytes(labels_table), _parquet_bytes(episodes_table)
+    labels_bytes, episodes_bytes = parquet_bytes(labels_table), parquet_bytes(episodes_table)
 
     out = dataset.root / LABELS_DIR / name
     step_counts = {LABEL_NAMES[code]: int((labels_all == code).sum()) for code in (SAFE, AMBIGUOUS, FALLING, EXCLUDED)}

@@ -18,10 +18,14 @@ meta/stats_parts/ alike.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import tempfile
 from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from falldata.errors import FalldataError
 
@@ -74,6 +78,17 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+#: How falldata encodes every Parquet file it writes (shards, labels, damage trials).
+PARQUET_OPTIONS = {"compression": "zstd", "compression_level": 3}
+
+
+def parquet_bytes(table: pa.Table) -> bytes:
+    """`table` as a Parquet file in memory, for atomic_write_bytes / Storage."""
+    sink = io.BytesIO()
+    pq.write_table(table, sink, **PARQUET_OPTIONS)
+    return sink.getvalue()
 
 
 def atomic_write_json(path: Path, payload: dict) -> None:

@@ -7,23 +7,20 @@ written last and marks the shard complete.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from falldata import __version__
-from falldata.dataset.layout import shard_files, shard_location
+from falldata.dataset.layout import parquet_bytes, shard_files, shard_location
 from falldata.dataset.storage import Storage
 from falldata.factors import FACTOR_NAMES
 from falldata.features import INDEX_FEATURES, Feature
 from falldata.simulator import EpisodeResult
 
 TASK = "walk under perturbations"
-PARQUET_OPTIONS = {"compression": "zstd", "compression_level": 3}
 
 
 def _arrow_type(feature: Feature) -> pa.DataType:
@@ -158,17 +155,11 @@ def partial_stats(results: Sequence[EpisodeResult], features: dict[str, Feature]
     return parts
 
 
-def _parquet_bytes(table: pa.Table) -> bytes:
-    sink = io.BytesIO()
-    pq.write_table(table, sink, **PARQUET_OPTIONS)
-    return sink.getvalue()
-
-
 def write_shard(storage: Storage, shard_index: int, results, features, first_index, policy_sha256, robot_sha256) -> dict:
     """Write shard `shard_index`; returns its manifest entry."""
     files = shard_files(shard_index)
-    data_bytes = _parquet_bytes(frame_table(results, features, first_index))
-    episodes_bytes = _parquet_bytes(episode_table(results, shard_index, first_index, policy_sha256, robot_sha256))
+    data_bytes = parquet_bytes(frame_table(results, features, first_index))
+    episodes_bytes = parquet_bytes(episode_table(results, shard_index, first_index, policy_sha256, robot_sha256))
     storage.write_atomic(files["data"], data_bytes)
     storage.write_atomic(files["stats"], json.dumps(partial_stats(results, features)).encode())
     storage.write_atomic(files["episodes"], episodes_bytes)       # last: marks the shard complete
