@@ -65,8 +65,15 @@ def generate(
     robot_xml: Optional[Path] = typer.Option(None, "--robot-xml", help="MJCF with the G1 joint names (default: Menagerie G1)."),
     factor_weights: Optional[Path] = typer.Option(
         None, "--factor-weights", help="TOML/JSON co-occurrence table (default: falldata/factor_weights.toml)."),
+    factor_settings: Optional[Path] = typer.Option(
+        None, "--factor-settings",
+        help="TOML/JSON overrides of factor settings, e.g. [sensor_noise] scale_range = [20, 50] "
+             "(fields: see each factor's config in falldata/factors/; part of the config hash)."),
     shard_size: int = typer.Option(16, "--shard-size", help="Episodes per Parquet shard."),
-    post_impact_s: float = typer.Option(0.5, "--post-impact-s", help="Seconds recorded after ground impact."),
+    post_impact_s: float = typer.Option(
+        1.0, "--post-impact-s",
+        help="Seconds recorded after a fall's first non-foot contact (s, >= 0; the fall is confirmed "
+             "1 s after it, and the episode runs at least that long)."),
     recovery_window_s: float = typer.Option(
         4.0, "--recovery-window-s", help="Seconds after the last onset without impact that count as recovered."),
     command_resample_s: float = typer.Option(
@@ -77,11 +84,15 @@ def generate(
 ) -> None:
     """Simulate perturbed G1 walking episodes and store them as a LeRobot-v3 dataset.
 
-    Each episode walks nominally for 1.0-2.5 s, then 1..K failure factors start and it runs
-    to --post-impact-s after ground impact, or --recovery-window-s without impact (recovered).
+    Each episode walks nominally for 1.0-2.5 s, then 1..K failure factors start. A non-foot
+    contact with the world is a fall when 1 s later the robot is down (pelvis < 0.45 m, tilt
+    > 60 deg, or resting on a non-foot part with the pelvis < 0.6 m); the episode then runs to
+    --post-impact-s after that contact. Otherwise the contact is a recorded event and the
+    episode goes on; no fall within --recovery-window-s of the last onset = recovered.
 
-    Factors (paper ranges): sensor noise 2-10x training noise; pelvis push U[-2,2] m/s forward,
-    U[-1,1] m/s lateral; 1 m/s stance-foot slip; obstacles or terrain 0-15 cm high;
+    Factors (paper ranges): sensor noise 2-10x the policy's training noise (+ IMU noise and
+    tilt bias); pelvis push U[-2,2] m/s forward, U[-1,1] m/s lateral; stance-foot slip
+    (1 m/s kick, friction 0.05-0.2 for 0.2-0.5 s); obstacles or terrain 0-15 cm high;
     0-200 ms observation-to-action delay; PD gains 0.2-3x with a 0.1 m torso CoM offset.
 
     Without --episodes or --falls, 32 episodes are generated.
@@ -96,7 +107,7 @@ def generate(
     summary = _run(
         generate_dataset, out_dir, episodes=episodes, falls=falls, max_factors=factors, seed=seed,
         workers=workers, policy=policy, robot_xml=robot_xml, factor_weights=factor_weights,
-        episodes_per_shard=shard_size, progress=progress and sys.stderr.isatty(),
+        factor_settings=factor_settings, episodes_per_shard=shard_size, progress=progress and sys.stderr.isatty(),
         episode_config=EpisodeConfig(post_impact_s=post_impact_s, recovery_window_s=recovery_window_s,
                                      command_resample_s=command_resample_s),
         executor=executor, ray_address=address,
@@ -151,8 +162,12 @@ def validate(
 @app.command()
 def label(
     dataset: Path = typer.Argument(..., help="Dataset directory."),
-    t1: str = typer.Option("2T/3", "--t1", help="End of the safe phase: a fraction of T (2T/3, 0.5T) or T-SECONDS."),
-    t2: str = typer.Option("T-0.1", "--t2", help="Start of the falling phase, same forms (T-0.1 = 100 ms before impact)."),
+    t1: str = typer.Option("max(2T/3, onset)", "--t1",
+                           help="End of the safe phase: a fraction of T (2T/3, 0.5T) or T-SECONDS, from the episode "
+                                "start (may precede the perturbation), or max(EXPR, onset): never before the first "
+                                "factor onset."),
+    t2: str = typer.Option("T-0.1", "--t2", help="Start of the falling phase, same forms (T-0.1 = 100 ms before "
+                                                 "impact); t1 is clipped to t2."),
     name: str = typer.Option("default", "--name", help="Label set name, stored in DATASET/labels/NAME/."),
 ) -> None:
     """Segment each falling episode into safe (t <= t1), ambiguous, falling (t > t2); T = impact time."""
@@ -190,11 +205,14 @@ def eval_predictor_cmd(
     dataset: Path = typer.Argument(..., help="Dataset directory."),
     split: str = typer.Option("val", "--split", help="val (the run's validation episodes), train, or all."),
     threshold: float = typer.Option(0.5, "--threshold", help="Alarm threshold on fall_prob, in (0, 1]."),
+    safe_until: str = typer.Option("max(2T/3, onset)", "--safe-until",
+                                   help="Stable steps of a fall: t <= this boundary (label --t1 forms; a plain 2T/3 "
+                                        "counts from the episode start, before the perturbation's onset)."),
 ) -> None:
     """FAR (false alarms on safe steps), lead time before impact, misses, per factor, threshold sweep."""
     from predictor.evaluate import eval_predictor
 
-    metrics = _run(eval_predictor, run_dir, dataset, split=split, threshold=threshold)
+    metrics = _run(eval_predictor, run_dir, dataset, split=split, threshold=threshold, safe_until=safe_until)
     lead = metrics.get("lead_time_mean_s")
     typer.echo(
         f"FAR {100 * metrics['far']:.3f}% over {metrics['n_safe_steps']} safe steps; lead time "
@@ -378,7 +396,7 @@ def demo(
     summary = _run(generate_dataset, dataset, episodes=episodes, seed=seed, workers=workers, progress=tty)
     _print_summary(summary, header="[1/8] generate")
     _run(label_dataset, dataset)
-    typer.echo("[2/8] label: t1 = 2T/3, t2 = T - 0.1 s")
+    typer.echo("[2/8] label: t1 = max(2T/3, onset), t2 = T - 0.1 s")
     # Small data: small batches and more epochs than the paper's 5 x 4096 (see README).
     train = _run(train_predictor, dataset, run, epochs=10, batch_size=32, seed=seed)
     typer.echo(f"[3/8] train-predictor: {train.train_episodes} train / {train.val_episodes} val episodes, "

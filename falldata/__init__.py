@@ -3,7 +3,7 @@
 Data flows one way: simulate -> record -> store -> label -> learn -> view.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 #: Version of the on-disk dataset layout (meta/falldata.json, column set, units).
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"

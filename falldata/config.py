@@ -6,6 +6,9 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass, field
 
+from falldata.falls import FallConfirmConfig
+from falldata.nominal import HOLOSOMA_G1_LOCO_NOISE
+
 
 @dataclass(frozen=True)
 class EpisodeConfig:
@@ -14,7 +17,7 @@ class EpisodeConfig:
     warmup_s: tuple[float, float] = (1.0, 2.5)     # nominal walking before the factors' onset
     onset_jitter_s: float = 0.2                    # each factor's onset = common onset + U[0, jitter]
     recovery_window_s: float = 4.0                 # no impact this long after the last onset = recovered
-    post_impact_s: float = 0.5                     # recorded after the impact
+    post_impact_s: float = 1.0                     # recorded after a fall's first contact (>= its confirmation)
     command_resample_s: float = 0.0                # 0 = one velocity command per episode
     stand_probability: float = 0.1                 # share of episodes commanded to stand still
     initial_height_m: float = 0.78                 # pelvis height at reset, default pose
@@ -33,6 +36,13 @@ class GenerateConfig:
     factor_table: dict = field(default_factory=dict)
     episodes_per_shard: int = 16
     episode: EpisodeConfig = EpisodeConfig()
+    fall: FallConfirmConfig = FallConfirmConfig()
+    #: The nominal policy's training observation noise (PolicyContract.training_noise):
+    #: the 1x level of the sensor-noise factor.
+    training_noise: dict = field(default_factory=lambda: dict(HOLOSOMA_G1_LOCO_NOISE))
+    #: Per-factor overrides of the factors' default settings (factor -> field -> value), e.g.
+    #: {"sensor_noise": {"scale_range": [20, 50]}}; `generate --factor-settings FILE`.
+    factor_settings: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -41,7 +51,8 @@ class GenerateConfig:
     def from_json(cls, raw: dict) -> "GenerateConfig":
         """Inverse of to_json (as stored in meta/falldata.json: tuples come back as lists)."""
         episode = {k: tuple(v) if isinstance(v, list) else v for k, v in raw["episode"].items()}
-        return cls(**{**raw, "episode": EpisodeConfig(**episode)})
+        fall = FallConfirmConfig(**raw["fall"]) if "fall" in raw else FallConfirmConfig()
+        return cls(**{**raw, "episode": EpisodeConfig(**episode), "fall": fall})
 
     def config_hash(self) -> str:
         """Hash of the data-determining config: a dataset only ever resumes with the same one.

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from falldata.config import GenerateConfig
-from falldata.factors import FACTORS
+from falldata.factors import make_factor
 from falldata.factors.cooccurrence import CooccurrenceTable
 
 
@@ -66,14 +66,14 @@ def sample_episode(
     names = table.draw(rng, config.max_factors)
     factors = []
     for name in names:
-        params = FACTORS[name]().sample(rng)
+        params = make_factor(name, config).sample(rng)
         factors.append(FactorDraw(name, params, warmup_s + float(rng.uniform(0.0, ep.onset_jitter_s))))
     period = ep.command_resample_s if ep.command_resample_s > 0 else float("inf")
     horizon_s = warmup_s + ep.onset_jitter_s + ep.slip_wait_s + ep.recovery_window_s + ep.post_impact_s
     n_segments = 1 if not np.isfinite(period) else int(np.ceil(horizon_s / period))
     commands = np.stack([_sample_command(rng, command_ranges, ep.stand_probability) for _ in range(n_segments)])
     for draw in factors:
-        commands = np.stack([FACTORS[draw.name]().adjust_command(draw.params, c) for c in commands])
+        commands = np.stack([make_factor(draw.name).adjust_command(draw.params, c) for c in commands])
     return EpisodeSpec(
         episode_index=episode_index,
         seed=config.seed,
@@ -87,5 +87,8 @@ def sample_episode(
 
 def max_episode_steps(config: GenerateConfig, control_dt_s: float) -> int:
     ep = config.episode
-    horizon_s = ep.warmup_s[1] + ep.onset_jitter_s + ep.slip_wait_s + ep.recovery_window_s + ep.post_impact_s
+    # A contact just before the recovery deadline keeps the episode going for its
+    # confirmation window, and a fall confirmed then records post_impact_s more.
+    horizon_s = (ep.warmup_s[1] + ep.onset_jitter_s + ep.slip_wait_s + ep.recovery_window_s
+                 + config.fall.window_s + ep.post_impact_s)
     return int(np.ceil(horizon_s / control_dt_s)) + 2

@@ -119,6 +119,31 @@ class _Progress:
             self.bar.stop()
 
 
+def load_factor_settings(source: Path | dict | None) -> dict:
+    """Factor settings overrides from a TOML/JSON file (or a dict), checked against each factor's config."""
+    from falldata.factors import factor_settings
+
+    if source is None:
+        return {}
+    if isinstance(source, dict):
+        raw = source
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise FalldataError(f"factor settings file not found: {path}")
+        try:
+            text = path.read_text()
+            raw = json.loads(text) if path.suffix == ".json" else __import__("tomllib").loads(text)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise FalldataError(f"factor settings {path} is not valid {'JSON' if path.suffix == '.json' else 'TOML'}: "
+                                f"{str(exc).splitlines()[0]}") from None
+    if not isinstance(raw, dict) or not all(isinstance(v, dict) for v in raw.values()):
+        raise FalldataError("factor settings must be a table per factor, e.g. [sensor_noise] scale_range = [20, 50]")
+    for name, overrides in raw.items():
+        factor_settings(name, overrides)          # raises on unknown factors or fields
+    return {name: dict(overrides) for name, overrides in sorted(raw.items())}
+
+
 def _validate_options(episodes, falls, max_factors, workers, episodes_per_shard, episode_config, executor) -> int:
     if (episodes is None) == (falls is None):
         raise FalldataError("give exactly one of --episodes N or --falls N")
@@ -148,6 +173,7 @@ def generate_dataset(
     policy: str = "ppo",
     robot_xml: Path | None = None,
     factor_weights: Path | None = None,
+    factor_settings: Path | dict | None = None,
     episodes_per_shard: int = 16,
     progress: bool = True,
     episode_config: EpisodeConfig = EpisodeConfig(),
@@ -168,10 +194,16 @@ def generate_dataset(
     pol = NominalPolicy(policy)
     robot = build_robot(pol.contract, robot_xml)
     table = load_table(factor_weights)
+    if pol.contract.training_noise is None and table.to_json().get("factor_weights", {}).get("sensor_noise", 0) > 0:
+        raise FalldataError(f"policy {pol.contract.path} does not say which observation noise it was trained with "
+                            "(ONNX metadata observation_noise); the sensor-noise factor needs it, or give "
+                            "--factor-weights with sensor_noise = 0")
+    settings = load_factor_settings(factor_settings)
     config = GenerateConfig(
         seed=seed, max_factors=max_factors, policy=policy, policy_sha256=pol.contract.sha256,
         robot_sha256=robot.model_sha256, factor_table=table.to_json(), episodes_per_shard=episodes_per_shard,
-        episode=episode_config,
+        episode=episode_config, training_noise=dict(pol.contract.training_noise or {}),
+        factor_settings=settings,
     )
     features = frame_features(robot)
     storage = Storage(out_dir, filesystem)

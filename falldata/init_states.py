@@ -12,7 +12,10 @@ falldata.replay) and kept only if it is kinematically valid:
 
 An init-state set is a folder: `manifest.json` (provenance, counts by rejection reason,
 the actor-observation contract) and `states/file-XXX.parquet`, one row per state with the
-float64 physics state, the last 5 actor-observation frames, and provenance.
+float64 physics state, the last 5 actor-observation frames, provenance, and the
+`stiffness_scale` / `damping_scale` of the episode's dynamics mismatch at that time (1 where
+it had none or its onset was later): a protective controller's kp / kd are multiplied by
+them (falldata.controllers.GainScale), so the mismatch carries on past the switch.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from falldata import SCHEMA_VERSION, __version__
-from falldata.controllers import PROTECTIVE_FRAME_TERMS, PROTECTIVE_HISTORY
+from falldata.controllers import PROTECTIVE_FRAME_TERMS, PROTECTIVE_HISTORY, GainScale
 from falldata.damage import adjacent_bodies
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, read_json
 from falldata.dataset.reader import open_dataset
@@ -36,7 +39,7 @@ from falldata.errors import FalldataError
 from falldata.features import PHYSICS_STATE_SPEC
 from falldata.nominal import CONTROL_DT_S, NominalPolicy
 from falldata.progress import counter
-from falldata.replay import episode_model, model_edits, restore_step
+from falldata.replay import episode_model, mismatch_gain_scale, model_edits, restore_step
 from falldata.robot import RobotModel, build_robot
 from falldata.simulator import projected_gravity, roll_pitch
 
@@ -284,7 +287,21 @@ def _states_table(kept: list[Candidate]) -> pa.Table:
         columns[key] = pa.array([int(c.provenance[key]) for c in kept], pa.int64())
     for key in ("time_s", "fall_prob", "time_to_impact_s"):
         columns[key] = pa.array([float(c.provenance[key]) for c in kept], pa.float64())
+    scales = [mismatch_gain_scale(c.factors_json, float(c.provenance["time_s"])) for c in kept]
+    columns["stiffness_scale"] = pa.array([g.stiffness for g in scales], pa.float64())
+    columns["damping_scale"] = pa.array([g.damping for g in scales], pa.float64())
     return pa.table(columns)
+
+
+def state_gain_scales(states: dict[str, np.ndarray]) -> list[GainScale]:
+    """Per state of `InitStateSet.states()`, the dynamics-mismatch scales of a controller's gains.
+
+    From the `stiffness_scale` / `damping_scale` columns; sets written before them get the
+    same values from each row's factors_json and time_s.
+    """
+    if "stiffness_scale" in states and "damping_scale" in states:
+        return [GainScale(float(k), float(d)) for k, d in zip(states["stiffness_scale"], states["damping_scale"])]
+    return [mismatch_gain_scale(str(f), float(t)) for f, t in zip(states["factors_json"], states["time_s"])]
 
 
 def sample_init(
@@ -347,7 +364,7 @@ def sample_init(
         for candidate in make_candidates(advance):
             offered += 1
             time_s = candidate.provenance["time_s"]
-            key = (candidate.factors_json, len(model_edits(candidate.factors_json, time_s)))
+            key = (candidate.factors_json, tuple(f["name"] for f in model_edits(candidate.factors_json, time_s)))
             if key not in models:
                 models[key] = episode_model(robot, candidate.factors_json, time_s)
             model = models[key]

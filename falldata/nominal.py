@@ -6,7 +6,12 @@ Contract (holosoma G1 29-DoF locomotion, see README "Policy contract"):
   (per joint, N*m/rad and N*m*s/rad), optional `command_ranges`, `default_joint_pos`,
   `action_scale`;
 - joint target = default_joint_pos + action_scale * clip(action, -100, 100), at 50 Hz;
-- observation = the terms of OBSERVATION_TERMS concatenated in that (alphabetical) order.
+- observation = the terms of OBSERVATION_TERMS concatenated in that (alphabetical) order;
+- optional metadata `observation_noise`: the uniform noise half-widths the policy was
+  trained with, per term, in the term's raw unit before scaling (`dof_pos` rad, `dof_vel`
+  rad/s, `base_ang_vel` rad/s, `projected_gravity` unit vector); the sensor-noise factor
+  scales these. The shipped holosoma policies carry no such key: their published values
+  are in TRAINING_NOISE_BY_SHA256.
 """
 
 from __future__ import annotations
@@ -26,6 +31,20 @@ G1_DEFAULT_JOINT_POS = {
     "right_hip_pitch_joint": -0.312, "right_knee_joint": 0.669, "right_ankle_pitch_joint": -0.363,
     "left_shoulder_pitch_joint": 0.2, "left_shoulder_roll_joint": 0.2, "left_elbow_joint": 0.6,
     "right_shoulder_pitch_joint": 0.2, "right_shoulder_roll_joint": -0.2, "right_elbow_joint": 0.6,
+}
+
+#: The observation terms that carry noise, and the proprioception field each corrupts.
+NOISY_TERMS = ("dof_pos", "dof_vel", "base_ang_vel", "projected_gravity")
+
+#: holosoma's G1 29-DoF locomotion observation noise (config_values/loco/g1/observation.py,
+#: `g1_29dof_loco_single_wolinvel`, actor terms; uniform, added before scaling, no noise
+#: level multiplier): joint position 0.01 rad, joint velocity 0.1 rad/s, and none on the
+#: IMU (base angular velocity, projected gravity). Both shipped policies (PPO and FastSAC)
+#: were trained with this observation config. Keyed by the ONNX files' SHA-256.
+HOLOSOMA_G1_LOCO_NOISE = {"dof_pos": 0.01, "dof_vel": 0.1, "base_ang_vel": 0.0, "projected_gravity": 0.0}
+TRAINING_NOISE_BY_SHA256 = {
+    "c9d310f479c2da1e86f468de24f64e102a2a275c14eed0fa341473612d942294": HOLOSOMA_G1_LOCO_NOISE,   # ppo
+    "8346fd90778439395922a8c7256f24125ae84b8dea949128bac9e23c02bc7717": HOLOSOMA_G1_LOCO_NOISE,   # fastsac
 }
 
 #: (name, size) of each observation term, in the order the policy expects (alphabetical).
@@ -72,6 +91,9 @@ class PolicyContract:
     default_joint_pos: np.ndarray   # [29] rad
     action_scale: float
     command_ranges: dict[str, tuple[float, float]]
+    #: Uniform noise half-widths the policy was trained with, per NOISY_TERMS term (raw
+    #: units); None when neither the ONNX metadata nor TRAINING_NOISE_BY_SHA256 knows them.
+    training_noise: dict[str, float] | None = None
 
 
 def _metadata(session, path: Path) -> dict:
@@ -83,6 +105,18 @@ def _metadata(session, path: Path) -> dict:
         return {key: json.loads(value) for key, value in raw.items()}
     except json.JSONDecodeError as exc:
         raise FalldataError(f"policy {path}: metadata is not JSON ({exc})") from None
+
+
+def _training_noise(meta: dict, sha256: str, path: Path) -> dict[str, float] | None:
+    """The policy's training observation noise: ONNX metadata first, then the table of shipped policies."""
+    raw = meta.get("observation_noise")
+    if raw is None:
+        known = TRAINING_NOISE_BY_SHA256.get(sha256)
+        return dict(known) if known is not None else None
+    if not isinstance(raw, dict) or any(k not in NOISY_TERMS for k in raw) or \
+            any(not isinstance(v, (int, float)) or v < 0 for v in raw.values()):
+        raise FalldataError(f"policy {path}: metadata observation_noise must map {NOISY_TERMS} to half-widths >= 0")
+    return {term: float(raw.get(term, 0.0)) for term in NOISY_TERMS}
 
 
 def _dynamic_batch_model(path: Path) -> bytes:
@@ -125,15 +159,17 @@ class NominalPolicy:
         if default is None:
             default = [G1_DEFAULT_JOINT_POS.get(name, 0.0) for name in dof_names]
         ranges = meta.get("command_ranges", {"lin_vel_x": [-1, 1], "lin_vel_y": [-1, 1], "ang_vel_yaw": [-1, 1]})
+        sha256 = sha256_file(path)
         self.contract = PolicyContract(
             path=path,
-            sha256=sha256_file(path),
+            sha256=sha256,
             dof_names=dof_names,
             kp=np.asarray(meta["kp"], dtype=np.float64),
             kd=np.asarray(meta["kd"], dtype=np.float64),
             default_joint_pos=np.asarray(default, dtype=np.float64),
             action_scale=float(meta.get("action_scale", 0.25)),
             command_ranges={key: (float(lo), float(hi)) for key, (lo, hi) in ranges.items() if key != "heading"},
+            training_noise=_training_noise(meta, sha256, path),
         )
         self._session = ort.InferenceSession(_dynamic_batch_model(path), options, providers=["CPUExecutionProvider"])
         self._input_name = inputs[0].name

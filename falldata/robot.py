@@ -7,7 +7,10 @@
 - adds sensors read at every sim step: per-body ground contact (count + net force),
   per-protected-geom ground contact, actuator torque and joint-limit torque per joint;
 - adds disabled slots for trip geometry (boxes and one heightfield) that the foot-trip
-  factor moves into place per episode without recompiling.
+  factor moves into place per episode without recompiling;
+- matches the joint dynamics of the model the walking policy was trained on (holosoma's
+  G1 config): per-joint armature from TRAINING_ARMATURE and no joint friction loss
+  (the Menagerie G1 has armature 0.01 and frictionloss 0.3 on every joint).
 """
 
 from __future__ import annotations
@@ -40,6 +43,20 @@ HFIELD_ROWS = 48
 HFIELD_HALF_SIZE_M = 1.2     # heightfield patch is 2.4 m x 2.4 m
 HFIELD_MAX_HEIGHT_M = 0.15
 DISABLED_Z_M = -5.0
+#: Rotor armature (kg m^2) per G1 joint kind in holosoma's robot config
+#: (src/holosoma/holosoma/config_values/robot.py, `g1_29dof`, `dof_armature_list`; IsaacGym
+#: applies it per joint). holosoma's training URDF has no <dynamics> tags, so passive joint
+#: damping and friction were 0 in training: JOINT_FRICTIONLOSS = 0 matches that.
+#: Keyed by the joint-name suffix after "left_"/"right_"; the same on both sides.
+TRAINING_ARMATURE = {
+    "hip_pitch_joint": 0.010177520, "hip_roll_joint": 0.025101925, "hip_yaw_joint": 0.010177520,
+    "knee_joint": 0.025101925, "ankle_pitch_joint": 0.007219450, "ankle_roll_joint": 0.007219450,
+    "waist_yaw_joint": 0.010177520, "waist_roll_joint": 0.007219450, "waist_pitch_joint": 0.007219450,
+    "shoulder_pitch_joint": 0.003609725, "shoulder_roll_joint": 0.003609725, "shoulder_yaw_joint": 0.003609725,
+    "elbow_joint": 0.003609725, "wrist_roll_joint": 0.003609725, "wrist_pitch_joint": 0.00425,
+    "wrist_yaw_joint": 0.00425,
+}
+JOINT_FRICTIONLOSS = 0.0
 
 
 @dataclass
@@ -103,6 +120,18 @@ def _name_collision_geoms(spec: mujoco.MjSpec) -> None:
         name = base if base not in used else f"{base}_{index}"
         geom.name = name
         used.add(name)
+
+
+def _training_joint_dynamics(spec: mujoco.MjSpec) -> int:
+    """Set armature and friction loss of the G1 joints to holosoma's training values; returns how many."""
+    changed = 0
+    for joint in spec.joints:
+        kind = joint.name.removeprefix("left_").removeprefix("right_")
+        if kind in TRAINING_ARMATURE:
+            joint.armature = TRAINING_ARMATURE[kind]
+            joint.frictionloss = JOINT_FRICTIONLOSS
+            changed += 1
+    return changed
 
 
 def _pd_actuators(spec: mujoco.MjSpec, policy: PolicyContract) -> None:
@@ -193,6 +222,7 @@ def build_robot(policy: PolicyContract, xml_path: Path | None = None) -> RobotMo
         raise FalldataError(f"robot model {xml_path} does not compile: {str(exc).splitlines()[0]}") from None
     spec = _load_spec(xml_path)
     spec.option.timestep = SIM_DT_S
+    _training_joint_dynamics(spec)
     _name_collision_geoms(spec)
     _pd_actuators(spec, policy)
     robot_bodies = [b.name for b in spec.bodies if b.name != "world" and b.name]

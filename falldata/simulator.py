@@ -38,7 +38,8 @@ import numpy as np
 
 from falldata.config import GenerateConfig
 from falldata.episode import EpisodeSpec, episode_rngs, max_episode_steps
-from falldata.factors import FACTOR_NAMES, FACTORS, EnvContext, FailureFactor, Proprioception
+from falldata.factors import FACTOR_NAMES, EnvContext, FailureFactor, Proprioception, make_factor
+from falldata.falls import FallConfirmer, pelvis_tilt_rad
 from falldata.features import PHYSICS_STATE_SPEC, Feature, frame_features
 from falldata.nominal import ACTION_CLIP, CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy, build_observation
 from falldata.robot import SIM_DT_S, SUBSTEPS, RobotModel
@@ -46,7 +47,7 @@ from falldata.robot import SIM_DT_S, SUBSTEPS, RobotModel
 #: Model fields that factors may change; restored from the pristine model before each episode.
 MUTABLE_MODEL_FIELDS = (
     "actuator_gainprm", "actuator_biasprm", "body_ipos", "geom_pos", "geom_size", "geom_quat",
-    "geom_aabb", "geom_rbound", "geom_contype", "geom_conaffinity", "hfield_data",
+    "geom_aabb", "geom_rbound", "geom_contype", "geom_conaffinity", "hfield_data", "geom_friction",
 )
 
 _BADQACC = mujoco.mjtWarning.mjWARN_BADQACC
@@ -66,6 +67,17 @@ class EpisodeResult:
     invalid_reason: str | None
     factor_onsets_s: dict[str, float | None]
     realized: dict[str, Any] = field(default_factory=dict)
+    #: Every non-foot contact with the world (falls.ContactEvent.to_json), the fall's own last.
+    contact_events: list[dict] = field(default_factory=list)
+
+    @property
+    def outcome(self) -> str:
+        """"fall", "recovered_contact" (non-foot contacts, no fall), "recovered" or "invalid"."""
+        if not self.valid:
+            return "invalid"
+        if self.fell:
+            return "fall"
+        return "recovered_contact" if self.contact_events else "recovered"
 
     @property
     def duration_s(self) -> float:
@@ -193,6 +205,7 @@ class _Env:
         foot = set(robot.foot_body_ids.tolist())
         self.nonfoot_rows = np.array([i for i, b in enumerate(robot.body_ids) if b not in foot])
         self.nonfoot_found_adr = robot.body_contact_adr[self.nonfoot_rows, 0]
+        self.nonfoot_force_adr = robot.body_contact_adr[self.nonfoot_rows, 1:4]   # [n, 3]
         # Live views of MjData (its arrays never move) and of this slot's substep rows.
         d = self.data
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
@@ -240,19 +253,22 @@ class _Env:
         self.command[:] = spec.command_at(0.0)
         self._command_varies = bool(np.isfinite(spec.command_period_s))
         self.ctx = EnvContext(self.robot, model, self.data, self.rng, self.command)
-        self.factors = [(FACTORS[d.name](), d) for d in spec.factors]
+        self.factors = [(make_factor(d.name, self.config), d) for d in spec.factors]
         self.onset_done = {d.name: None for d in spec.factors}
         self._awaiting = list(self.factors)            # onset not yet applied, in spec order
         self._corrupting: list = []                    # active factors that corrupt proprioception
         self._delaying: list = []                      # active factors with an action latency
+        self._ending: list = []                        # (end time s, factor, draw) of timed factors
         self.batch.factor_active[self.slot] = False    # only this episode's factors set flags
         self.realized: dict[str, Any] = {}
         self.step = 0
         self.sim_step = 0
         self.last_action[:] = 0.0
         self.pending: deque[tuple[int, np.ndarray]] = deque()
-        self.impact_sim_step = None
+        self.impact_sim_step = None                    # T of a confirmed fall
         self.impact_body = self.impact_geom = None
+        self.falls = FallConfirmer(self.config.fall)
+        self._watch_contact = True                     # no window open and no fall confirmed
         self.invalid_reason = None
         self.badqacc_start = self._badqacc.number
         ep = self.config.episode
@@ -268,11 +284,28 @@ class _Env:
     def active_factors(self):
         return [(f, d) for f, d in self.factors if self.onset_done[d.name] is not None]
 
+    @property
+    def has_factor_events(self) -> bool:
+        """Whether a factor's onset or end is still to come."""
+        return bool(self._awaiting or self._ending)
+
     # -- per control step ----------------------------------------------------------------
     def apply_onsets(self) -> None:
-        if not self._awaiting or self.impact_sim_step is not None:
-            return
+        """Apply the factors whose onset has come, and end the timed ones whose window is over.
+
+        Onsets wait while a contact's confirmation window is open and never come after a
+        fall (they would perturb a robot on the ground); ends always happen on time.
+        """
         t, changed = self.time_s, False
+        for end_s, factor, draw in list(self._ending):
+            if t >= end_s - 1e-9:
+                factor.on_end(self.ctx, draw.params)
+                self._ending.remove((end_s, factor, draw))
+                changed = True
+        if not self._watch_contact:
+            if changed:
+                mujoco.mj_forward(self._model, self.data)
+            return
         for factor, draw in list(self._awaiting):
             if t < draw.onset_s:
                 continue
@@ -288,6 +321,9 @@ class _Env:
                     self._corrupting.append((factor, draw))
                 if _overrides(factor, "action_latency_s"):
                     self._delaying.append((factor, draw))
+                duration_s = factor.duration_s(draw.params)
+                if duration_s is not None:
+                    self._ending.append((t + duration_s, factor, draw))
                 changed = True
         if changed:
             if self._step_model is not self._model and not self._model_is_pristine():
@@ -317,32 +353,47 @@ class _Env:
             step(m, d)
             sensor_row[:] = sensordata
             cfrc_row[:] = cfrc_int
-            if self.impact_sim_step is None and count_nonzero(sensordata[found]):
+            if self._watch_contact and count_nonzero(sensordata[found]):
                 self.sim_step = sim_step
-                self._record_impact()
+                self._open_contact()
             sim_step += 1
         self.sim_step = sim_step
 
-    def _record_impact(self) -> None:
-        """Name the first non-foot body (and geom) touching the ground at this sim step."""
+    def _open_contact(self) -> None:
+        """Open a confirmation window for the first non-foot body (and geom) touching the world now."""
         robot, d = self.robot, self.data
         rows = self.nonfoot_rows[d.sensordata[self.nonfoot_found_adr] > 0]
         forces = np.linalg.norm(d.sensordata[robot.body_contact_adr[rows, 1:4]], axis=1)
         row = int(rows[int(np.argmax(forces))])
         body_id = int(robot.body_ids[row])
-        self.impact_sim_step = self.sim_step
-        self.impact_body = robot.body_names[row]
+        geom = None
         for g1, g2 in zip(d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]):
             for mine, other in ((int(g1), int(g2)), (int(g2), int(g1))):
-                if self._model.geom_bodyid[mine] == body_id and self._model.geom_bodyid[other] == 0:
-                    self.impact_geom = robot.geom_names[mine] or f"geom_{mine}"
-                    return
+                if geom is None and self._model.geom_bodyid[mine] == body_id and self._model.geom_bodyid[other] == 0:
+                    geom = robot.geom_names[mine] or f"geom_{mine}"
+        self.falls.open(self.sim_step, SIM_DT_S, robot.body_names[row], geom)
+        self._watch_contact = False
+
+    def _update_fall(self) -> None:
+        """Feed the open confirmation window with this control step's end state."""
+        d, sensor = self.data, self.sensor_buf
+        found = self.nonfoot_found_adr
+        in_contact = bool(np.count_nonzero(d.sensordata[found]))
+        force_n = float(np.sqrt((sensor[:, self.nonfoot_force_adr] ** 2).sum(axis=2)).max())
+        verdict = self.falls.update(self.time_s, float(d.qpos[2]), pelvis_tilt_rad(d.qpos[3:7]), in_contact, force_n)
+        if verdict == "fall":
+            fall = self.falls.fall
+            self.impact_sim_step, self.impact_body, self.impact_geom = fall.sim_step, fall.body, fall.geom
+        elif verdict == "recovered":
+            self._watch_contact = True
 
     def _finish_step(self, finite: bool) -> None:
         """Advance to the next control step: command, end of episode (`finite`: qpos/qvel are)."""
         self.step += 1
         if self._command_varies:
             self.command[:] = self.spec.command_at(self.time_s)
+        if self.falls.is_open and finite:
+            self._update_fall()
         self._check_end(finite)
 
     def _check_end(self, finite: bool | None = None) -> None:
@@ -357,13 +408,14 @@ class _Env:
         if self.invalid_reason is not None:
             done = True
         elif self.impact_sim_step is not None:
-            done = time_s >= self.impact_sim_step * SIM_DT_S + self.config.episode.post_impact_s
+            done = time_s >= self.impact_sim_step * SIM_DT_S + self.config.episode.post_impact_s - 1e-9
         else:
-            done = time_s >= self._recovered_at_s
+            done = time_s >= self._recovered_at_s and not self.falls.is_open
         self.done = done or self.step >= self.max_steps
 
     def result(self) -> EpisodeResult:
         n = self.step
+        self.falls.close_unresolved()
         fell = self.impact_sim_step is not None and self.invalid_reason is None
         return EpisodeResult(
             spec=self.spec,
@@ -378,6 +430,7 @@ class _Env:
             invalid_reason=self.invalid_reason,
             factor_onsets_s=dict(self.onset_done),
             realized=self.realized,
+            contact_events=[event.to_json() for event in self.falls.events],
         )
 
 
@@ -520,7 +573,7 @@ class FallSimulator:
                 sel = slice(None) if slots == all_slots else np.array(slots)
                 obs = self.obs if slots == all_slots else np.zeros((len(slots), OBS_DIM), dtype=np.float32)
             for env in envs:
-                if env._awaiting:
+                if env.has_factor_events:
                     env.apply_onsets()
             _observe_batch(envs, sel, self.phase.phase[sel], obs)
             if obs is not self.obs:

@@ -27,6 +27,7 @@ from falldata.factors.foot_trip import FootTrip, apply_trip_geometry
 from falldata.factors.sensor_noise import SensorNoise
 from falldata.factors.system_delay import SystemDelay
 from falldata.features import PHYSICS_STATE_SPEC
+from falldata.nominal import CONTROL_DT_S
 from falldata.robot import HFIELD_HALF_SIZE_M, SIM_DT_S, SUBSTEPS
 from falldata.simulator import MUTABLE_MODEL_FIELDS, FallSimulator
 
@@ -71,6 +72,7 @@ def test_sampled_parameters_cover_the_paper_ranges():
         span = hi - lo
         assert values.min() < lo + 0.01 * span and values.max() > hi - 0.01 * span
     assert all(s["speed_m_s"] == 1.0 for s in slip)
+    assert all(0.05 <= s["friction"] <= 0.2 and 0.2 <= s["window_s"] <= 0.5 for s in slip)
     assert all(d["com_offset_m"] == 0.1 for d in dyn)
 
 
@@ -123,8 +125,11 @@ def _foot_ground_force(model, data, foot_body: int) -> np.ndarray:
     return total
 
 
+SLIP = {"speed_m_s": 1.0, "friction": 0.1, "window_s": 0.4}
+
+
 @pytest.mark.parametrize("direction", [2.2, -0.7])
-def test_foot_slip_kicks_the_stance_foot_by_1_m_s(robot, default_q, helpers, direction):
+def test_foot_slip_kicks_the_stance_foot_by_1_m_s_through_its_leg(robot, default_q, helpers, direction):
     model, data = helpers.standing(robot, default_q, yaw_rad=0.3, settle_steps=60)
     ctx = helpers.context(robot, model, data)
     forces = [np.linalg.norm(_foot_ground_force(model, data, int(b))) for b in robot.foot_body_ids]
@@ -136,28 +141,77 @@ def test_foot_slip_kicks_the_stance_foot_by_1_m_s(robot, default_q, helpers, dir
 
     body, other = int(robot.foot_body_ids[foot]), int(robot.foot_body_ids[1 - foot])
     before = helpers.body_velocity_world(model, data, body)
+    other_before = helpers.body_velocity_world(model, data, other)
     qpos_before = data.qpos.copy()
     qvel_before = data.qvel.copy()
-    realized = FootSlip().on_onset(ctx, {"direction_rad": direction, "speed_m_s": 1.0})
+    realized = FootSlip().on_onset(ctx, {"direction_rad": direction, **SLIP})
     mujoco.mj_forward(model, data)
     after = helpers.body_velocity_world(model, data, body)
 
     expected = np.array([np.cos(direction), np.sin(direction), 0.0])
     dv = after[3:] - before[3:]
     np.testing.assert_allclose(dv, expected, atol=1e-6)
-    assert np.hypot(dv[0], dv[1]) == pytest.approx(1.0, abs=1e-6)
     np.testing.assert_array_equal(data.qpos, qpos_before)               # a velocity change only
     assert realized["stance_foot"] == model.body(body).name
     np.testing.assert_allclose(realized["delta_world_m_s"], expected, atol=1e-12)
-    # minimum-norm joint-space change: dqvel lies in the row space of the foot Jacobian
-    jacp = np.zeros((3, model.nv))
-    mujoco.mj_jacBody(model, data, jacp, None, body)
+    # only the stance leg's six joints move: the pelvis gets no share of the kick
     dq = data.qvel - qvel_before
-    y, *_ = np.linalg.lstsq(jacp.T, dq, rcond=None)
-    np.testing.assert_allclose(jacp.T @ y, dq, atol=1e-9)
+    changed = np.flatnonzero(dq)
+    side = ("left", "right")[foot]
+    leg = {adr for name, adr in zip(robot.joint_names, robot.dof_adr) if name.startswith(side)
+           and any(k in name for k in ("hip", "knee", "ankle"))}
+    assert len(leg) == 6 and set(changed.tolist()) <= leg
+    np.testing.assert_array_equal(dq[:6], 0.0)
     # it is the stance foot that slips, not the other one
-    other_dv = helpers.body_velocity_world(model, data, other)[3:]
-    assert np.linalg.norm(other_dv) < 1.0
+    other_dv = helpers.body_velocity_world(model, data, other) - other_before
+    assert np.abs(other_dv).max() < 1e-9
+    # and that foot's geoms are slippery now (the foot's geom priority makes its friction the contact's)
+    geoms = realized["foot_geoms"]
+    assert len(geoms) == 4 and np.all(model.geom_friction[geoms, 0] == 0.1)
+    assert np.all(model.geom_priority[geoms] > model.geom_priority[0])
+
+
+def _foot_travel_m(robot, policy, friction, seed_index):
+    """Horizontal travel of the slipping foot from the onset to the window's end + 0.1 s, in a run."""
+    onset = 1.0
+    spec = EpisodeSpec(seed_index, 5, np.array([[0.0, 0.0, 0.0]]), float("inf"), 0.4, onset,
+                       [FactorDraw("foot_slip", {"direction_rad": 0.8, "speed_m_s": 1.0, "friction": friction,
+                                                 "window_s": 0.4}, onset)])
+    (res,) = _run(robot, policy, [spec], recovery_s=1.0)
+    realized = json.loads(json.dumps(res.realized["foot_slip"]))
+    body = mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_BODY, realized["stance_foot"])
+    start = int(round(res.factor_onsets_s["foot_slip"] / CONTROL_DT_S))
+    model, data = robot.model, mujoco.MjData(robot.model)
+    positions = []
+    for k in (start, start + 25):
+        mujoco.mj_setState(model, data, res.frames["physics_state"][k], PHYSICS_STATE_SPEC)
+        mujoco.mj_forward(model, data)
+        positions.append(data.xpos[body, :2].copy())
+    return float(np.linalg.norm(positions[1] - positions[0])), res
+
+
+def test_foot_slip_slides_the_foot_while_friction_is_low_then_restores_it(robot, policy):
+    """The paper's 1 m/s kick on a slippery patch slides the foot >= 5 cm; on the foot's own
+    friction the same kick is a scuff."""
+    slid, res = _foot_travel_m(robot, policy, friction=0.1, seed_index=0)
+    scuff, _ = _foot_travel_m(robot, policy, friction=0.6, seed_index=0)
+    assert slid >= 0.05
+    assert scuff < 0.5 * slid
+    # the window ends on time: the recorded episode's model is pristine again afterwards
+    assert res.valid
+
+
+def test_foot_slip_friction_is_part_of_the_restored_model(robot):
+    """A state inside the slip window replays on the slippery model, one after it on the pristine one."""
+    from falldata.replay import episode_model
+
+    factors = json.dumps([{"name": "foot_slip", "params": {"window_s": 0.3}, "onset_s": 2.0,
+                           "realized": {"foot_geoms": [int(g) for g in np.flatnonzero(
+                               robot.model.geom_bodyid == robot.foot_body_ids[0])][:4], "friction": 0.07}}])
+    inside, after = episode_model(robot, factors, 2.2), episode_model(robot, factors, 2.3)
+    geoms = json.loads(factors)[0]["realized"]["foot_geoms"]
+    assert np.all(inside.geom_friction[geoms, 0] == 0.07)
+    assert after is robot.model
 
 
 @pytest.mark.parametrize("lifted", [0, 1])
@@ -548,36 +602,85 @@ def test_dynamics_mismatch_moves_the_whole_body_com(robot, default_q, helpers, y
 # Sensor noise
 # ------------------------------------------------------------------------------------
 
-def test_sensor_noise_is_bounded_uniform_at_scale_times_training_level(robot, default_q, helpers):
+HOLOSOMA_NOISE = {"dof_pos": 0.01, "dof_vel": 0.1, "base_ang_vel": 0.0, "projected_gravity": 0.0}
+
+
+def _noise_params(scale, imu_ang_vel=0.0, imu_gravity=0.0, tilt_bias=0.0, tilt_axis=0.0, base=HOLOSOMA_NOISE):
+    return {"scale": scale, "training_noise": dict(base), "imu_ang_vel_noise_rad_s": imu_ang_vel,
+            "imu_gravity_noise": imu_gravity, "imu_tilt_bias_rad": tilt_bias, "imu_tilt_axis_rad": tilt_axis}
+
+
+def test_sensor_noise_1x_is_the_shipped_policies_own_training_noise(policy):
+    """holosoma's G1 policies were trained with joint pos 0.01 rad, joint vel 0.1 rad/s, no IMU noise."""
+    from falldata.nominal import NominalPolicy, _training_noise
+
+    assert policy.contract.training_noise == HOLOSOMA_NOISE
+    assert NominalPolicy("fastsac").contract.training_noise == HOLOSOMA_NOISE
+    # a policy that declares its own noise in the ONNX metadata is taken at its word ...
+    declared = _training_noise({"observation_noise": {"dof_pos": 0.02, "dof_vel": 1.5}}, "0" * 64, "p.onnx")
+    assert declared == {"dof_pos": 0.02, "dof_vel": 1.5, "base_ang_vel": 0.0, "projected_gravity": 0.0}
+    # ... an unknown policy without it has none, and malformed values are refused
+    assert _training_noise({}, "0" * 64, "p.onnx") is None
+    with pytest.raises(FalldataError, match="observation_noise"):
+        _training_noise({"observation_noise": {"dof_pos": -1}}, "0" * 64, "p.onnx")
+    # the generator's factor draws carry the 1x level they scale
+    config = GenerateConfig(training_noise=HOLOSOMA_NOISE)
+    from falldata.factors import make_factor
+    params = make_factor("sensor_noise", config).sample(np.random.default_rng(0))
+    assert params["training_noise"] == HOLOSOMA_NOISE and 2.0 <= params["scale"] <= 10.0
+
+
+def _noise_samples(ctx, params, true, n=3000):
     factor = SensorNoise()
-    base = factor.config.training_noise
-    scale = 6.5
+    noise = {name: [] for name in ("joint_pos", "joint_vel", "base_ang_vel", "projected_gravity")}
+    for _ in range(n):
+        seen = Proprioception(true.base_ang_vel, true.projected_gravity, true.joint_pos, true.joint_vel)
+        factor.corrupt_proprioception(ctx, params, seen)
+        for name in noise:
+            noise[name].append(getattr(seen, name) - getattr(true, name))
+    return {name: np.array(v) for name, v in noise.items()}
+
+
+def test_sensor_noise_is_bounded_uniform_at_scale_times_training_level(robot, default_q, helpers):
+    scale, imu_ang_vel, imu_gravity = 6.5, 0.05, 0.01
     model, data = helpers.standing(robot, default_q)
     ctx = helpers.context(robot, model, data, seed=4)
     rng = np.random.default_rng(9)
-    true = Proprioception(rng.normal(size=3), np.array([0.1, -0.2, -0.97]), default_q + rng.normal(0, 0.1, 29),
+    true = Proprioception(rng.normal(size=3), np.array([0.0, 0.0, -1.0]), default_q + rng.normal(0, 0.1, 29),
                           rng.normal(0, 1, 29))
     frozen = [a.copy() for a in (true.base_ang_vel, true.projected_gravity, true.joint_pos, true.joint_vel)]
-    terms = {"joint_pos": base.joint_pos_rad, "joint_vel": base.joint_vel_rad_s,
-             "base_ang_vel": base.base_ang_vel_rad_s, "projected_gravity": base.projected_gravity}
-    noise = {name: [] for name in terms}
-    for _ in range(3000):
-        seen = Proprioception(true.base_ang_vel, true.projected_gravity, true.joint_pos, true.joint_vel)
-        factor.corrupt_proprioception(ctx, {"scale": scale}, seen)
-        for name in terms:
-            noise[name].append(getattr(seen, name) - getattr(true, name))
+    noise = _noise_samples(ctx, _noise_params(scale, imu_ang_vel, imu_gravity), true)
     for got, want in zip(frozen, (true.base_ang_vel, true.projected_gravity, true.joint_pos, true.joint_vel)):
         np.testing.assert_array_equal(got, want)                  # the true values are not modified
-    for name, level in terms.items():
-        values = np.array(noise[name])
-        bound = scale * level
+    bounds = {"joint_pos": scale * 0.01, "joint_vel": scale * 0.1,   # the policy's training terms, scaled
+              "base_ang_vel": imu_ang_vel, "projected_gravity": imu_gravity}   # IMU terms: absolute
+    for name, bound in bounds.items():
+        values = noise[name]
         assert np.abs(values).max() <= bound * (1 + 1e-12), name
         assert np.abs(values).max() > 0.98 * bound, name                       # the bound is reached
         assert values.std() == pytest.approx(bound / np.sqrt(3), rel=0.05), name   # uniform, not a few spikes
         assert abs(values.mean()) < 0.05 * bound, name
-        # independent across elements
-        if values.shape[1] > 1:
-            assert abs(np.corrcoef(values[:, 0], values[:, 1])[0, 1]) < 0.1
+        assert abs(np.corrcoef(values[:, 0], values[:, 1])[0, 1]) < 0.1        # independent across elements
+    # without IMU terms, the IMU signals stay clean whatever the scale: the policy never saw IMU noise
+    clean = _noise_samples(ctx, _noise_params(10.0), true, n=50)
+    assert np.abs(clean["base_ang_vel"]).max() == 0.0 and np.abs(clean["projected_gravity"]).max() == 0.0
+    assert np.abs(clean["joint_vel"]).max() > 0.5
+
+
+@pytest.mark.parametrize("axis", [0.0, 1.9])
+def test_imu_tilt_bias_rotates_gravity_by_a_constant_angle(robot, default_q, helpers, axis):
+    model, data = helpers.standing(robot, default_q)
+    ctx = helpers.context(robot, model, data, seed=4)
+    gravity = np.array([0.0, 0.0, -1.0])                # upright: the tilt axis is perpendicular to gravity
+    true = Proprioception(np.zeros(3), gravity, default_q.copy(), np.zeros(29))
+    noise = _noise_samples(ctx, _noise_params(1.0, tilt_bias=0.03, tilt_axis=axis), true, n=20)
+    seen = gravity + noise["projected_gravity"]
+    np.testing.assert_allclose(seen, seen[0:1].repeat(20, axis=0), atol=1e-15)          # constant, not noise
+    assert np.linalg.norm(seen[0]) == pytest.approx(1.0, abs=1e-12)                      # still a unit vector
+    assert np.arccos(np.clip(seen[0] @ gravity, -1, 1)) == pytest.approx(0.03, rel=1e-6)  # by the bias angle
+    rotation_axis = np.cross(gravity, seen[0])
+    np.testing.assert_allclose(rotation_axis / np.linalg.norm(rotation_axis), [np.cos(axis), np.sin(axis), 0],
+                               atol=1e-9)                                                # about that axis
 
 
 def test_sensor_noise_reaches_the_policy_input_only_after_onset(robot, policy):
@@ -586,23 +689,26 @@ def test_sensor_noise_reaches_the_policy_input_only_after_onset(robot, policy):
 
     scale = 8.0
     spec = EpisodeSpec(3, 0, np.array([[0.4, 0.0, 0.0]]), float("inf"), 0.0, 0.4,
-                       [FactorDraw("sensor_noise", {"scale": scale}, 0.4)])
+                       [FactorDraw("sensor_noise", _noise_params(scale), 0.4)])
     (res,) = _run(robot, policy, [spec], recovery_s=0.8)
     onset = 20
-    f, base = res.frames, SensorNoise().config.training_noise
+    f = res.frames
     seen_q = f["observation.policy_input"][:, OBS_SLICES["dof_pos"]].astype(np.float64)
     true_q = (f["observation.state"].astype(np.float64) - policy.contract.default_joint_pos)
     seen_dq = f["observation.policy_input"][:, OBS_SLICES["dof_vel"]].astype(np.float64) / DOF_VEL_SCALE
     true_dq = f["observation.joint_vel"].astype(np.float64)
+    seen_w = f["observation.policy_input"][:, OBS_SLICES["base_ang_vel"]].astype(np.float64)
+    true_w = f["observation.base_ang_vel"].astype(np.float64) * 0.25
     eps = 1e-5
     assert np.abs(seen_q[:onset] - true_q[:onset]).max() < eps
     assert np.abs(seen_dq[:onset] - true_dq[:onset]).max() < 1e-3
     pos_noise = np.abs(seen_q[onset:] - true_q[onset:])
-    assert pos_noise.max() <= scale * base.joint_pos_rad + eps
-    assert pos_noise.max() > 0.9 * scale * base.joint_pos_rad
+    assert pos_noise.max() <= scale * 0.01 + eps
+    assert pos_noise.max() > 0.9 * scale * 0.01
     vel_noise = np.abs(seen_dq[onset:] - true_dq[onset:])
-    assert vel_noise.max() <= scale * base.joint_vel_rad_s + 1e-3
-    assert vel_noise.max() > 0.9 * scale * base.joint_vel_rad_s
+    assert vel_noise.max() <= scale * 0.1 + 1e-3
+    assert vel_noise.max() > 0.9 * scale * 0.1
+    assert np.abs(seen_w - true_w).max() < 1e-5         # no IMU term in this draw: the gyro is clean
 
 
 # ------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ from falldata.config import EpisodeConfig, GenerateConfig
 from falldata.episode import EpisodeSpec, FactorDraw
 from falldata.factors import FACTORS
 from falldata.factors.foot_trip import apply_trip_geometry
+from falldata.falls import FallConfirmConfig
 from falldata.features import PHYSICS_STATE_SPEC
 from falldata.nominal import CONTROL_DT_S
 from falldata.robot import SIM_DT_S, SUBSTEPS
@@ -51,7 +52,8 @@ STAND = _spec(0, yaw=0.5)
 # dips to ~0.5 m, no impact); -3 m/s reliably knocks it over onto the pelvis.
 FALL = _spec(1, yaw=-0.7, factors=[_push(-3.0)])
 WALK = _spec(2, command=(0.6, 0.1, 0.2), yaw=0.5, warmup=0.6,
-             factors=[FactorDraw("sensor_noise", {"scale": 4.0}, 0.6), _push(1.0, 0.5, onset=0.7)])
+             factors=[FactorDraw("sensor_noise", {"scale": 4.0, "training_noise": {"dof_pos": 0.01, "dof_vel": 0.1}}, 0.6),
+                      _push(1.0, 0.5, onset=0.7)])
 MODIFYING = _spec(3, command=(0.5, 0.0, 0.0), yaw=-0.5, warmup=0.4, factors=[
     FactorDraw("dynamics_mismatch", {"stiffness_scale": 0.5, "damping_scale": 2.5, "com_direction_rad": 1.0,
                                      "com_offset_m": 0.1}, 0.4),
@@ -131,8 +133,13 @@ def test_hard_backward_push_makes_the_robot_fall(robot, policy, episodes):
     feet = [_row(robot, n) for n in foot_names]
     others = [i for i in range(len(robot.body_names)) if i not in feet]
     assert f["peak.contact_force_n"][:k_imp, others].max() == 0.0
-    # the episode ends post_impact_s after the impact
-    end = res.impact_time_s + POST_IMPACT_S
+    # the fall is confirmed 1 s after the contact (the robot is down then), and the episode
+    # ends at the later of that and post_impact_s after the impact
+    assert res.outcome == "fall"
+    (event,) = res.contact_events
+    assert event["became_fall"] and event["confirmed_by"] == "pelvis_height"
+    assert event["time_s"] == res.impact_time_s and event["body"] == res.impact_body
+    end = res.impact_time_s + max(POST_IMPACT_S, FallConfirmConfig().window_s)
     assert res.duration_s >= end - 1e-9 and (res.length - 1) * CONTROL_DT_S < end - 1e-9
 
 

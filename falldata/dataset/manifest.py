@@ -23,7 +23,8 @@ FPS = int(round(1.0 / CONTROL_DT_S))
 
 
 def totals(shards: list[dict]) -> dict[str, int]:
-    return {key: sum(s[key] for s in shards) for key in ("episodes", "frames", "falls", "invalid")}
+    keys = ("episodes", "frames", "falls", "recovered_contact", "invalid")
+    return {key: sum(s.get(key, 0) for s in shards) for key in keys}
 
 
 def info_json(features: dict[str, Feature], shards: list[dict]) -> dict:
@@ -56,7 +57,7 @@ def falldata_json(config: GenerateConfig, policy: PolicyContract, robot: RobotMo
         "config_hash": config.config_hash(),
         "config": config.to_json(),
         "policy": {
-            "name": config.policy, "sha256": policy.sha256,
+            "name": config.policy, "sha256": policy.sha256, "training_noise": policy.training_noise,
             "dof_names": list(policy.dof_names), "kp": policy.kp.tolist(), "kd": policy.kd.tolist(),
             "default_joint_pos": policy.default_joint_pos.tolist(), "action_scale": policy.action_scale,
             "command_ranges": {k: list(v) for k, v in policy.command_ranges.items()},
@@ -67,6 +68,15 @@ def falldata_json(config: GenerateConfig, policy: PolicyContract, robot: RobotMo
             "protected_parts": {p: [robot.geom_names[g] for g in ids] for p, ids in robot.protected_geom_ids.items()},
             "torque_limit_nm": robot.torque_limit.tolist(), "joint_range_rad": robot.joint_range.tolist(),
             "body_mass_kg": robot.body_mass.tolist(),
+            "dof_armature": robot.model.dof_armature[robot.dof_adr].tolist(),
+            "dof_frictionloss": robot.model.dof_frictionloss[robot.dof_adr].tolist(),
+        },
+        "outcomes": {
+            "fall": "a non-foot contact with the world confirmed by a loss of support within the window "
+                    "(falldata.falls); impact_time_s = that contact",
+            "recovered_contact": "non-foot contacts (contact_events_json), none followed by a fall",
+            "recovered": "no non-foot contact", "invalid": "simulation diverged (invalid_reason)",
+            "confirmation": config.to_json()["fall"],
         },
         "sim": {"sim_dt_s": SIM_DT_S, "substeps": SUBSTEPS, "control_dt_s": CONTROL_DT_S, "fps": FPS},
         "factor_names": list(FACTOR_NAMES),

@@ -4,6 +4,9 @@ FACTORS maps each factor's name to its class; FACTOR_NAMES is the order of the r
 `factor_active` flags.
 """
 
+from dataclasses import fields, replace
+
+from falldata.errors import FalldataError
 from falldata.factors.base import EnvContext, FailureFactor, Proprioception
 from falldata.factors.dynamics_mismatch import DynamicsMismatch
 from falldata.factors.external_force import ExternalForce
@@ -20,4 +23,36 @@ FACTORS: dict[str, type[FailureFactor]] = {
 }
 FACTOR_NAMES: tuple[str, ...] = tuple(FACTORS)
 
-__all__ = ["FACTORS", "FACTOR_NAMES", "EnvContext", "FailureFactor", "Proprioception"]
+
+def factor_settings(name: str, overrides: dict, training_noise: dict | None = None):
+    """Factor `name`'s config dataclass: its defaults, with `overrides` (field -> value) applied.
+
+    Unknown factors or fields are a FalldataError; list values become tuples (ranges).
+    """
+    if name not in FACTORS:
+        raise FalldataError(f"unknown factor {name!r} (known: {', '.join(FACTOR_NAMES)})")
+    default = FACTORS[name]().config
+    known = {f.name for f in fields(default)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise FalldataError(f"factor {name} has no setting {unknown[0]!r} (settings: {', '.join(sorted(known))})")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    if name == SensorNoise.name and training_noise is not None:
+        values["training_noise"] = dict(training_noise)
+    return replace(default, **values)
+
+
+def make_factor(name: str, config=None) -> FailureFactor:
+    """Factor `name` for a generation `config` (falldata.config.GenerateConfig; None: defaults).
+
+    Its settings are the defaults (the paper's ranges) with the config's `factor_settings`
+    overrides; sensor noise takes its 1x level from the config's `training_noise` (the
+    nominal policy's own, from its contract).
+    """
+    if config is None:
+        return FACTORS[name]()
+    settings = factor_settings(name, config.factor_settings.get(name, {}), config.training_noise)
+    return FACTORS[name](settings)
+
+
+__all__ = ["FACTORS", "FACTOR_NAMES", "EnvContext", "FailureFactor", "Proprioception", "make_factor"]

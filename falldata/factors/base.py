@@ -3,7 +3,9 @@
 A factor (1) samples its parameters from the episode RNG before the episode starts, and
 (2) acts on the simulation from its onset on, through one or more hooks:
 `on_onset` (a one-time physical change: velocity kick, new geometry, new dynamics),
-`corrupt_proprioception` (every control step while active), `action_latency_s`.
+`corrupt_proprioception` (every control step while active), `action_latency_s`; a factor
+that acts for a limited window (foot slip's low friction) returns its length from
+`duration_s` and undoes its change in `on_end`.
 Everything sampled or realised is JSON-serialisable and recorded with the episode.
 """
 
@@ -61,6 +63,13 @@ class FailureFactor:
     def on_onset(self, ctx: EnvContext, params: dict[str, Any]) -> dict[str, Any] | None:
         """One-time change at onset; returns what was realised (recorded), or None."""
         return None
+
+    def duration_s(self, params: dict[str, Any]) -> float | None:
+        """How long after its onset the factor ends (`on_end` is then called); None: never."""
+        return None
+
+    def on_end(self, ctx: EnvContext, params: dict[str, Any]) -> None:
+        """Undo a timed change (called `duration_s` after the onset, at control-step resolution)."""
 
     def corrupt_proprioception(self, ctx: EnvContext, params: dict[str, Any], proprio: Proprioception) -> None:
         """Modify `proprio` in place, every control step while active."""
