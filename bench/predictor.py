@@ -4,7 +4,8 @@
 
 Training: SYNTHETIC random sequences (features ~ N(0, 1), lengths uniform in 150..350
 steps, mean 250 like the paper's trajectories; each labelled safe / ambiguous / falling
-with the default 2T/3, T-0.1 s boundaries), run through the real training loop
+with 2T/3, T-0.1 s boundaries: synthetic sequences have no factor onset, where the
+default t1 = max(2T/3, onset) is 2T/3), run through the real training loop
 (predictor.train.fit: batches of 4096, length-bucketed chunks, Adam). The figure is
 sequences/s, extrapolated to the paper-scale run (65,536 training sequences x 5 epochs).
 Latency: one 50 Hz step of predictor.onnx (batch 1, explicit hidden state) with

@@ -15,7 +15,9 @@ the switch, which happens at the same step in both):
   protective controller against the nominal policy continuing (falldata eval-damage).
 
 The predictor reads the true proprioception, as in the dataset it was trained on; sensor
-noise corrupts what the nominal policy sees.
+noise corrupts what the nominal policy sees. A dynamics mismatch stays in force after the
+switch: the protective controller's gains are multiplied by its stiffness/damping scales
+(falldata.controllers.GainScale), as in eval-damage.
 """
 
 from __future__ import annotations
@@ -27,7 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from falldata.config import GenerateConfig
-from falldata.controllers import BASELINES, OnnxController, actuator_ids, apply_pd_gains, make_baseline
+from falldata.controllers import (
+    BASELINES, GainScale, OnnxController, actuator_ids, apply_pd_gains, make_baseline,
+)
 from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH, STATS_PATH, TASKS_PATH, atomic_write_json
 from falldata.dataset.manifest import aggregate_stats, falldata_json, info_json, tasks_parquet
 from falldata.dataset.reader import open_dataset
@@ -54,6 +58,11 @@ def _controller(name: str):
     return make_baseline(name) if name in BASELINES else OnnxController(name)
 
 
+def mismatch_scale_now(env: _Env) -> GainScale:
+    """The gain scales of the dynamics mismatches whose onset has come in `env`'s episode."""
+    return GainScale.of_mismatches(d.params for _, d in env.active_factors() if d.name == "dynamics_mismatch")
+
+
 @dataclass
 class ProtectedEpisode:
     result: object
@@ -71,7 +80,7 @@ def run_protected_episode(env: _Env, spec, policy: NominalPolicy, predictor: Str
     probs, active = [], []
     controller, engage_step, ids = None, None, None
     while not env.done:
-        if env._awaiting:
+        if env.has_factor_events:
             env.apply_onsets()
         env.observe(phase.phase[0], obs[0])
         k = env.step
@@ -84,8 +93,9 @@ def run_protected_episode(env: _Env, spec, policy: NominalPolicy, predictor: Str
             controller.reset(env.model, env.data, robot)
         if controller is not None:
             command = controller.targets_and_gains(env.model, env.data, robot)
-            # Gains now; the target goes through the env's action path (and its latency queue).
-            apply_pd_gains(env.model, ids, command)
+            # Gains now, times the mismatch's scales (the controller's own would drop them);
+            # the target goes through the env's action path (and its latency queue).
+            apply_pd_gains(env.model, ids, mismatch_scale_now(env).apply(command))
             action = (command.target_rad - contract.default_joint_pos) / contract.action_scale
         else:
             action = policy.act(obs)[0]

@@ -12,7 +12,16 @@ Baselines (paper, Table "Qualitative evaluations"):
 - `nominal`: the walking policy simply continues;
 - `default-pose`: hold DEFAULT_POSE (below) with the nominal gains;
 - `damping`: kp ~ 0 (1e-5), kd = 10, target = q at the switch, zero target velocity.
-`OnnxController` runs an exported protective policy (observation contract, see there).
+`OnnxController` runs an exported protective policy (observation contract, see there); its
+targets are bounded by the joints' position and velocity limits (`bound_targets`), the
+same bound policy/env.py trains under (paper Sec. III: "target joint positions ...
+bounded by the robot's joint position and velocity limits").
+
+Dynamics mismatch carries through the switch: an episode whose `dynamics_mismatch`
+factor had scaled its PD gains (falldata.factors.dynamics_mismatch) keeps that scale
+under every controller, so `rollout_protective_episode` multiplies each command's kp/kd
+by the state's `GainScale` (falldata.replay.mismatch_gain_scale) instead of letting the
+controller's own gains overwrite it. The torso CoM offset is in the model and stays anyway.
 """
 
 from __future__ import annotations
@@ -21,7 +30,7 @@ import json
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Iterable, Mapping, Protocol
 
 import mujoco
 import numpy as np
@@ -29,7 +38,7 @@ import numpy as np
 from falldata.damage import DamageAccumulator, DamageLayout, DamageMetrics
 from falldata.errors import FalldataError
 from falldata.nominal import (
-    ACTION_CLIP, G1_DEFAULT_JOINT_POS, OBS_DIM, OBS_SLICES, GaitPhase, NominalPolicy, build_observation,
+    ACTION_CLIP, CONTROL_DT_S, G1_DEFAULT_JOINT_POS, OBS_DIM, OBS_SLICES, GaitPhase, NominalPolicy, build_observation,
 )
 from falldata.robot import SUBSTEPS, RobotModel
 from falldata.simulator import projected_gravity, roll_pitch
@@ -50,6 +59,25 @@ DEFAULT_POSE_ARM_RAD = {
 }
 
 
+#: Joint velocity limits of the G1 (rad/s), from Unitree's G1 29-DoF URDF
+#: (github.com/unitreerobotics/unitree_ros, robots/g1_description/g1_29dof_rev_1_0.urdf,
+#: `<limit velocity=...>`, as of commit 5ae4fa5 "update joint limit", 2025-03-27, which
+#: lowered ankle pitch/roll and waist roll/pitch from 37 to 30); the MJCF has no velocity
+#: limits. Per joint kind, the same for the left_ and right_ joint.
+_G1_VELOCITY_LIMIT_BY_KIND_RAD_S = {
+    "hip_pitch": 32.0, "hip_roll": 20.0, "hip_yaw": 32.0, "knee": 20.0, "ankle_pitch": 30.0, "ankle_roll": 30.0,
+    "shoulder_pitch": 37.0, "shoulder_roll": 37.0, "shoulder_yaw": 37.0, "elbow": 37.0,
+    "wrist_roll": 37.0, "wrist_pitch": 22.0, "wrist_yaw": 22.0,
+}
+#: The one table of joint velocity limits (rad/s), keyed by MuJoCo joint name: what the
+#: protective policy's targets are bounded with, in training (policy/env.py) and deployed
+#: (OnnxController).
+G1_JOINT_VELOCITY_LIMIT_RAD_S: dict[str, float] = {
+    **{f"{side}_{kind}_joint": v for side in ("left", "right") for kind, v in _G1_VELOCITY_LIMIT_BY_KIND_RAD_S.items()},
+    "waist_yaw_joint": 32.0, "waist_roll_joint": 30.0, "waist_pitch_joint": 30.0,
+}
+
+
 @dataclass(frozen=True, eq=False)
 class PdCommand:
     """One control step's PD set-point, per joint in the robot's joint order."""
@@ -57,6 +85,34 @@ class PdCommand:
     target_rad: np.ndarray
     kp_nm_per_rad: np.ndarray
     kd_nms_per_rad: np.ndarray
+
+
+@dataclass(frozen=True)
+class GainScale:
+    """Factors on a controller's kp and kd: the episode's dynamics mismatch (1 = none)."""
+
+    stiffness: float = 1.0
+    damping: float = 1.0
+
+    @classmethod
+    def of_mismatches(cls, params: Iterable[Mapping]) -> "GainScale":
+        """The product of dynamics_mismatch factors' `stiffness_scale` / `damping_scale` params
+        (several multiply, as their edits of the model's gains do); (1, 1) for none."""
+        stiffness, damping = 1.0, 1.0
+        for p in params:
+            stiffness *= float(p["stiffness_scale"])
+            damping *= float(p["damping_scale"])
+        return cls(stiffness, damping)
+
+    def apply(self, command: PdCommand) -> PdCommand:
+        """The command with kp * stiffness and kd * damping (the target unchanged)."""
+        if self.stiffness == 1.0 and self.damping == 1.0:
+            return command
+        return PdCommand(command.target_rad, command.kp_nm_per_rad * self.stiffness,
+                         command.kd_nms_per_rad * self.damping)
+
+
+NO_GAIN_SCALE = GainScale()
 
 
 class ProtectiveController(Protocol):
@@ -87,6 +143,28 @@ def apply_pd_gains(model: mujoco.MjModel, ids: np.ndarray, command: PdCommand) -
     model.actuator_gainprm[ids, 0] = command.kp_nm_per_rad
     model.actuator_biasprm[ids, 1] = -command.kp_nm_per_rad
     model.actuator_biasprm[ids, 2] = -command.kd_nms_per_rad
+
+
+def joint_velocity_limits(robot: RobotModel) -> np.ndarray:
+    """[J] velocity limit per robot joint (rad/s), from G1_JOINT_VELOCITY_LIMIT_RAD_S."""
+    missing = [n for n in robot.joint_names if n not in G1_JOINT_VELOCITY_LIMIT_RAD_S]
+    if missing:
+        raise FalldataError(f"no velocity limit for joint(s) {', '.join(missing)} in G1_JOINT_VELOCITY_LIMIT_RAD_S")
+    return np.array([G1_JOINT_VELOCITY_LIMIT_RAD_S[n] for n in robot.joint_names])
+
+
+def bound_targets(target_rad: np.ndarray, q_rad: np.ndarray, joint_range_rad: np.ndarray,
+                  velocity_limit_rad_s: np.ndarray, dt_s: float = CONTROL_DT_S) -> np.ndarray:
+    """[J] PD targets within [q - v_max*dt, q + v_max*dt] and the joint's position range.
+
+    dt is one control step (0.02 s): a target no farther from q than the joint can move at
+    its velocity limit before the next target. The window is applied first and the range
+    last, so a joint beyond its (soft) range by more than v_max*dt gets the nearest range
+    limit: a target is always inside the range, as the exported ONNX's clamp guarantees.
+    """
+    reach = velocity_limit_rad_s * dt_s
+    windowed = np.clip(target_rad, q_rad - reach, q_rad + reach)
+    return np.clip(windowed, joint_range_rad[:, 0], joint_range_rad[:, 1])
 
 
 def apply_pd_command(model: mujoco.MjModel, data: mujoco.MjData, ids: np.ndarray, command: PdCommand) -> None:
@@ -217,7 +295,8 @@ def make_baseline(name: str, policy: NominalPolicy | None = None, **nominal_opti
 #: projected gravity (3), q - q_default (29, rad), dq (29, rad/s), previous action (29);
 #: PROTECTIVE_HISTORY frames concatenated oldest first, the history filled with the switch
 #: frame at reset and the previous action zero there. Output: 29 actions; target =
-#: q_default + action_scale * clip(action, +-100). ONNX metadata (JSON, all optional):
+#: q_default + action_scale * clip(action, +-100), then bound_targets (position range and
+#: q +- v_max * 0.02 s; the previous-action term is the unbounded action). ONNX metadata (JSON, all optional):
 #: `default_joint_pos`, `action_scale` (default 0.25), `kp`, `kd` (default: nominal gains).
 PROTECTIVE_FRAME_TERMS = (
     ("roll_pitch", 2), ("base_ang_vel", 3), ("projected_gravity", 3),
@@ -276,6 +355,7 @@ class OnnxController:
         self._default = self._vector("default_joint_pos", default_joint_pos(robot), n)
         self._kp, self._kd = self._vector("kp", kp, n), self._vector("kd", kd, n)
         self._scale = float(self.metadata.get("action_scale", 0.25))
+        self._velocity_limit = joint_velocity_limits(robot)
         self._last_action = np.zeros(n)
         frame = self._frame(data, robot)
         self._history = deque([frame] * PROTECTIVE_HISTORY, maxlen=PROTECTIVE_HISTORY)
@@ -293,7 +373,9 @@ class OnnxController:
         self.last_observation = obs[0]
         action = np.clip(self._session.run(None, {self._input: obs})[0][0], -ACTION_CLIP, ACTION_CLIP)
         self._last_action = action.astype(np.float64)
-        return PdCommand(self._default + self._scale * self._last_action, self._kp, self._kd)
+        target = bound_targets(self._default + self._scale * self._last_action, data.qpos[robot.qpos_adr],
+                               robot.joint_range, self._velocity_limit)
+        return PdCommand(target, self._kp, self._kd)
 
 
 # -- the episode ---------------------------------------------------------------------------------
@@ -304,11 +386,14 @@ def rollout_protective_episode(
     controller: ProtectiveController,
     n_steps: int = PROTECTIVE_EPISODE_STEPS,
     accumulator: DamageAccumulator | None = None,
+    gain_scale: GainScale = NO_GAIN_SCALE,
 ) -> DamageMetrics:
     """Switch to `controller` at the current state, run n_steps x 4 substeps, return the damage.
 
     `model` is the env's own copy: its PD gains are edited during the episode and restored
-    after it. `accumulator` (reset here: one trial per episode) defaults to the robot's
+    after it. Every command's gains are multiplied by `gain_scale`, the state's dynamics
+    mismatch (falldata.replay.mismatch_gain_scale), which the controller's gains would
+    otherwise overwrite. `accumulator` (reset here: one trial per episode) defaults to the robot's
     layout (all bodies, 29 joints, head and hands protected). The state is used as it is,
     without mj_forward, so that a state restored with mj_setState continues bit-exactly.
     """
@@ -323,7 +408,7 @@ def rollout_protective_episode(
     try:
         controller.reset(model, data, robot)
         for step in range(n_steps):
-            apply_pd_command(model, data, ids, controller.targets_and_gains(model, data, robot))
+            apply_pd_command(model, data, ids, gain_scale.apply(controller.targets_and_gains(model, data, robot)))
             for _ in range(SUBSTEPS):
                 mujoco.mj_step(model, data)
                 acc.update(data)

@@ -20,8 +20,13 @@ Definitions (peak over all sim steps of a trial unless said otherwise):
   parent exerts on it through the joint (mj_rnePostConstraint).
 - f_contact (N): per link, |vector sum of its ground contact forces|; "ground" is every
   geom of a static body (world-welded): floor, trip obstacles, terrain.
-- J, whole-body impulse (N*s): |vector sum of all ground contact forces on the robot| *
-  timestep, the largest single-step ground reaction impulse.
+- J, whole-body impulse (N*s), in two named forms, both from the step's ground impulse
+  |vector sum of all ground contact forces on the robot| * timestep:
+  J_step (`max_step_ground_impulse_ns`): the largest single sim step's, the paper's
+  definition ("within a single simulation time step", the instantaneous impact spike);
+  J_cum (`cumulative_ground_impulse_ns`): the sum over all sim steps of the trial, the
+  paper's "lowest cumulative impulse" (energy dissipated through the ground; a body
+  resting for N steps adds m*g*N*dt, so it also grows with the time spent on the ground).
 - illegal contact: a protected geom (head, hands) touching anything that is not its own
   or an adjacent (parent/child) link, ground included. Reported per trial as whether any
   occurred, on how many sim steps, and how many separate collisions (contact onsets per
@@ -315,12 +320,13 @@ def measure_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayou
 # -- one trial -------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class DamageMetrics:
-    """Peaks of one trial. The first nine fields are the paper's table columns."""
+    """Peaks (and the cumulative impulse) of one trial; TABLE_COLUMNS names the table's."""
 
     max_joint_torque_nm: float              # tau
     max_joint_reaction_force_n: float       # f_joint
     max_contact_force_n: float              # f_contact
-    max_ground_impulse_ns: float            # J
+    max_step_ground_impulse_ns: float       # J_step: largest single-sim-step ground impulse
+    cumulative_ground_impulse_ns: float     # J_cum: sum over the trial's sim steps
     illegal_contact: bool                   # N_illegal: did any occur
     illegal_contact_steps: int              # sim steps with an illegal contact
     illegal_contact_events: int             # separate collisions (onsets per protected part)
@@ -349,6 +355,7 @@ class DamageAccumulator:
         self._reaction = np.zeros(n_links)
         self._contact = np.zeros(n_links)
         self._impulse = 0.0
+        self._impulse_sum = 0.0
         self._self_contact = 0.0
         self._n_limit = 0
         self._illegal_steps = 0
@@ -364,6 +371,7 @@ class DamageAccumulator:
         np.maximum(self._reaction, step.joint_reaction_force_n, out=self._reaction)
         np.maximum(self._contact, np.linalg.norm(step.link_ground_force_n, axis=1), out=self._contact)
         self._impulse = max(self._impulse, step.ground_impulse_ns)
+        self._impulse_sum += step.ground_impulse_ns
         self._self_contact = max(self._self_contact, step.self_contact_force_n)
         self._n_limit = max(self._n_limit, step.n_limit_violations)
         self._illegal_steps += int(step.illegal_parts.any())
@@ -380,7 +388,8 @@ class DamageAccumulator:
             max_joint_torque_nm=float(self._torque.max(initial=0.0)),
             max_joint_reaction_force_n=float(self._reaction.max(initial=0.0)),
             max_contact_force_n=float(self._contact.max(initial=0.0)),
-            max_ground_impulse_ns=self._impulse,
+            max_step_ground_impulse_ns=self._impulse,
+            cumulative_ground_impulse_ns=self._impulse_sum,
             illegal_contact=self._illegal_steps > 0,
             illegal_contact_steps=self._illegal_steps,
             illegal_contact_events=self._events,
@@ -404,12 +413,14 @@ def torque_ratio(torque_nm: np.ndarray, rated_nm: np.ndarray) -> float:
 
 
 # -- many trials -------------------------------------------------------------------------------
-#: (DamageMetrics field, paper column) in the paper's table order.
+#: (DamageMetrics field, paper column) in the paper's table order; J in both forms (J_step is
+#: the paper's definition, J_cum its "cumulative impulse" remark).
 TABLE_COLUMNS = (
     ("max_joint_torque_nm", "tau (N*m)"),
     ("max_joint_reaction_force_n", "f_joint (N)"),
     ("max_contact_force_n", "f_contact (N)"),
-    ("max_ground_impulse_ns", "J (N*s)"),
+    ("max_step_ground_impulse_ns", "J_step (N*s)"),
+    ("cumulative_ground_impulse_ns", "J_cum (N*s)"),
     ("illegal_contact", "N_illegal"),
     ("max_joint_limit_violations", "N_limit"),
     ("max_torque_ratio", "R_torque"),

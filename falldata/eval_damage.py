@@ -1,7 +1,9 @@
 """`falldata eval-damage`: roll every initial state under each controller, report the damage.
 
 Each trial switches to the controller at the init state and runs the paper's protective
-episode (40 control steps at 50 Hz, PD at 200 Hz); the metrics are falldata.damage's.
+episode (40 control steps at 50 Hz, PD at 200 Hz); the metrics are falldata.damage's. A
+state of an episode with dynamics mismatch keeps it: the controller's gains are multiplied
+by the state's stiffness/damping scales (falldata.init_states.state_gain_scales).
 Trials run in worker processes (each builds the robot once); results are the paper's
 table, one row per controller, as Markdown and JSON, every trial in `trials.parquet`, and,
 with two or more controllers, each one's paired difference to the first (same states,
@@ -25,7 +27,7 @@ from falldata.damage import (
 )
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
 from falldata.errors import FalldataError
-from falldata.init_states import open_init_states
+from falldata.init_states import open_init_states, state_gain_scales
 from falldata.nominal import NominalPolicy
 from falldata.progress import counter
 from falldata.replay import episode_model, restore_step
@@ -67,7 +69,8 @@ def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
         nominal_input = row["nominal_policy_input"][None] if row["has_nominal_input"] else None
         controller = _controller(controller_name, policy, nominal_input)
         accumulator = DamageAccumulator(DamageLayout.from_robot(robot), model)
-        metrics = rollout_protective_episode(robot, model, data, controller, accumulator=accumulator)
+        metrics = rollout_protective_episode(robot, model, data, controller, accumulator=accumulator,
+                                             gain_scale=row["gain_scale"])
         results.append({k: v for k, v in asdict(metrics).items() if np.isscalar(v)})
     return results
 
@@ -88,8 +91,9 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
         raise FalldataError(f"init-state set {init_dir} was made with another robot model (sha256 differs)")
     states = init.states()
     n = len(states["physics_state"]) if limit is None else min(limit, len(states["physics_state"]))
-    rows = [{key: states[key][i] for key in ("physics_state", "factors_json", "time_s", "nominal_policy_input",
-                                             "has_nominal_input")} for i in range(n)]
+    scales = state_gain_scales(states)
+    rows = [{**{key: states[key][i] for key in ("physics_state", "factors_json", "time_s", "nominal_policy_input",
+                                                "has_nominal_input")}, "gain_scale": scales[i]} for i in range(n)]
     workers = max(1, workers or os.cpu_count() or 1)
     chunk = max(1, min(32, n // (4 * workers) or 1))
     batches = [rows[i: i + chunk] for i in range(0, n, chunk)]

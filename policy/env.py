@@ -3,9 +3,14 @@
 One MjModel copy per env (domain randomisation edits it). A control step is 50 Hz: the
 action (29) becomes joint position targets target = q_default + action_scale * a with a
 bounded so that every target lies inside the joint's position range (the same bound is
-inside the exported ONNX graph, see policy/export.py), then 4 sim steps of 5 ms with the
-robot's torque PD (200 Hz): the nominal gains, except damping mode's kd = 10 on the legs
-and waist (EnvConfig.leg_waist_kd_nms_per_rad; the exported ONNX carries the gains).
+inside the exported ONNX graph, see policy/export.py), and the target then bounded by the
+joint velocity limits too, to [q - v_max * 0.02 s, q + v_max * 0.02 s] within the range
+(falldata.controllers.bound_targets: state-dependent, so outside the graph; OnnxController
+applies the same bound when deployed). Then 4 sim steps of 5 ms with the robot's torque PD
+(200 Hz): the nominal gains, except damping mode's kd = 10 on the legs and waist
+(EnvConfig.leg_waist_kd_nms_per_rad; the exported ONNX carries the gains), times the
+domain randomisation's scales and, for a state of an episode with dynamics mismatch, that
+mismatch's stiffness/damping scales (as falldata.controllers.rollout_protective_episode does).
 Episodes are the paper's fixed 40 control steps from an init state; the episode end is
 terminal (the fall is over: no bootstrap). Envs are stepped in a Python loop, split over
 `threads` worker threads (mj_step releases the GIL).
@@ -25,7 +30,7 @@ from tensordict import TensorDict
 
 from falldata.controllers import (
     PROTECTIVE_ACTION_DIM, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, PdCommand, actuator_ids, apply_pd_gains,
-    default_joint_pos, nominal_gains,
+    bound_targets, default_joint_pos, joint_velocity_limits, nominal_gains,
 )
 from falldata.damage import DamageLayout
 from falldata.errors import FalldataError
@@ -102,6 +107,7 @@ class FallEnv:
         self.joint_ids = np.array([mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in robot.joint_names])
         self.root_body = mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_BODY, ROOT_BODY)
         self.action_low, self.action_high = action_bounds(robot, self.default_q, config.action_scale)
+        self.velocity_limit = joint_velocity_limits(robot)
         self.layout = DamageLayout.from_robot(robot)
         self.parts = contact_parts(robot.model, self.layout, config.reward.vulnerability_file)
         self.spec = reward_spec(self.layout, self.parts, config.reward)
@@ -154,8 +160,11 @@ class FallEnv:
         r = sample_randomization(rng, self.config.randomization, self.num_actions)
         apply_randomization(model, r, self.root_body, self.joint_ids)
         self.randomizations[k] = r
-        # gains only: the target (ctrl) is the action's, written at every step
-        apply_pd_gains(model, self.ids, PdCommand(self.default_q, self.kp * r.kp_scale, self.kd * r.kd_scale))
+        # Gains only: the target (ctrl) is the action's, written at every step. The state's
+        # dynamics mismatch multiplies them too (apply_factor_edits' scaling is overwritten here).
+        scale = self.pool.gain_scale(index)
+        apply_pd_gains(model, self.ids, PdCommand(self.default_q, self.kp * r.kp_scale * scale.stiffness,
+                                                  self.kd * r.kd_scale * scale.damping))
         mujoco.mj_resetData(model, data)
         mujoco.mj_setState(model, data, self.pool.physics_state[index], PHYSICS_STATE_SPEC)
         mujoco.mj_forward(model, data)
@@ -182,7 +191,7 @@ class FallEnv:
     # -- step -----------------------------------------------------------------------------------
     def _step_env(self, k: int, action: np.ndarray) -> None:
         model, data, robot = self.models[k], self.datas[k], self.robot
-        data.ctrl[self.ids] = self.default_q + self.config.action_scale * action
+        data.ctrl[self.ids] = self.bounded_target(data, action)
         impact = np.zeros(N_IMPACT)
         for _ in range(SUBSTEPS):
             mujoco.mj_step(model, data)
@@ -210,6 +219,11 @@ class FallEnv:
 
     def bounded_action(self, actions: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(actions, dtype=np.float64), self.action_low, self.action_high)
+
+    def bounded_target(self, data: mujoco.MjData, action: np.ndarray) -> np.ndarray:
+        """[J] PD target of a (position-bounded) action at the current q: within v_max * 0.02 s of it."""
+        return bound_targets(self.default_q + self.config.action_scale * action, data.qpos[self.robot.qpos_adr],
+                             self.robot.joint_range, self.velocity_limit)
 
     def step(self, actions: torch.Tensor):
         a = self.bounded_action(actions.detach().cpu().numpy())

@@ -2,7 +2,9 @@
 
 Graph: obs [B, 475] -> the actor's empirical normaliser -> MLP -> mean action ->
 clamp to the bounds that keep q_default + action_scale * a inside every joint's range
-(what the env applies; OnnxController's own +-100 clip is then a no-op). Metadata (JSON):
+(what the env applies; OnnxController's own +-100 clip is then a no-op). The velocity
+bound (target within v_max * 0.02 s of q) depends on the state, so it is not in the graph:
+the env and OnnxController both apply falldata.controllers.bound_targets. Metadata (JSON):
 default_joint_pos, action_scale, kp, kd (the nominal gains the env trains with) and
 `training` (provenance), read by OnnxController.
 """

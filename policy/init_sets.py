@@ -12,18 +12,20 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from falldata.controllers import PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY
+from falldata.controllers import NO_GAIN_SCALE, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, GainScale
 from falldata.damage import adjacent_bodies
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
 from falldata.errors import FalldataError
-from falldata.init_states import StageOneConfig, ValidityConfig, open_init_states, rejection_reason, stage_one_candidates
+from falldata.init_states import (
+    StageOneConfig, ValidityConfig, open_init_states, rejection_reason, stage_one_candidates, state_gain_scales,
+)
 from falldata.replay import restore_step
 from falldata.robot import RobotModel
 
@@ -35,9 +37,15 @@ class InitPool:
     factors_json: list[str]        # model edits of the recorded episode ("[]": none)
     time_s: np.ndarray             # [N] recording time (which factor edits apply)
     episode_index: np.ndarray      # [N] (-1 for Stage I)
+    #: [N] per state, its episode's dynamics-mismatch scales of the PD gains (None: all 1)
+    gain_scales: list[GainScale] | None = field(default=None)
 
     def __len__(self) -> int:
         return len(self.physics_state)
+
+    def gain_scale(self, index: int) -> GainScale:
+        """What the policy's kp / kd are multiplied by from state `index` on (dynamics mismatch)."""
+        return NO_GAIN_SCALE if self.gain_scales is None else self.gain_scales[index]
 
 
 def stage_one_pool(robot: RobotModel, n_states: int, seed: int, default_joint_pos: np.ndarray,
@@ -58,7 +66,8 @@ def pool_from_set(init_dir: Path) -> InitPool:
     s = open_init_states(init_dir).states()
     hist = np.asarray(s["actor_obs_history"], dtype=np.float64).reshape(-1, PROTECTIVE_HISTORY, PROTECTIVE_FRAME_DIM)
     return InitPool(np.asarray(s["physics_state"], dtype=np.float64), hist, [str(f) for f in s["factors_json"]],
-                    np.asarray(s["time_s"], dtype=np.float64), np.asarray(s["episode_index"]))
+                    np.asarray(s["time_s"], dtype=np.float64), np.asarray(s["episode_index"]),
+                    state_gain_scales(s))
 
 
 def split_init_states(init_dir: Path, train_dir: Path, held_out_dir: Path, held_out_fraction: float = 0.2,

@@ -1,8 +1,8 @@
 """`falldata ablate-predictor DATASET`: the paper's Table "Ablation of fall predictor design choices".
 
 Seven runs on one dataset, same seed (so the same 80/20 episode split) and same training
-budget; each row gets its label set DATASET/labels/ablate_<t1>_<t2>/ and its run under
-OUT/<row>/ (default OUT = DATASET/ablation/):
+budget; each row gets its label set DATASET/labels/ablate_<t1>_<t2>/ (boundary slugs, e.g.
+ablate_max_0.666667T_onset_T-0.2) and its run under OUT/<row>/ (default OUT = DATASET/ablation/):
 
     unmasked  MLP baseline   t1 = t2 = T-0.2 s
               GRU            t1 = t2 = T-0.2 s
@@ -12,10 +12,14 @@ OUT/<row>/ (default OUT = DATASET/ablation/):
               GRU            t1 = 2T/3, t2 = T-0.2 s
               GRU            t1 = 2T/3, t2 = T-0.4 s
 
+Every "2T/3" is the onset-aware label rule max(2T/3, onset) (falldata.labels): T counts
+from the episode start, so a plain 2T/3 can precede the first factor onset and the
+unmasked t1 = t2 = 2T/3 row would learn unperturbed walking as "falling".
+
 Every row is evaluated the same way (predictor.metrics): validation split, threshold 0.5,
-stable steps = recovered episodes plus t <= 2T/3 of falls, whatever the row trained on.
-So the T-0.2 rows are charged for alarms in (2T/3, T-0.2] by neither FAR nor a different
-stable set, and the 2T/3 row's alarms after 2T/3 count as (early) detections, as in the paper.
+stable steps = recovered episodes plus t <= max(2T/3, onset) of falls, whatever the row
+trained on. So the T-0.2 rows are charged for alarms in (t1, T-0.2] by neither FAR nor a
+different stable set, and the 2T/3 row's alarms after t1 count as (early) detections, as in the paper.
 The table goes to OUT/ablation.md (and OUT/ablation.json) and is returned.
 """
 
@@ -25,11 +29,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
-from falldata.labels import label_dataset, parse_boundary
+from falldata.labels import DEFAULT_T1, label_dataset, parse_boundary
 from predictor.evaluate import eval_predictor
 from predictor.train import Log, train_predictor
 
 ABLATION_DIR = "ablation"
+#: The paper's t1 = 2T/3, never before the episode's first factor onset.
+T1_2T3 = DEFAULT_T1
 
 
 @dataclass(frozen=True)
@@ -43,22 +49,28 @@ class AblationRow:
     @property
     def method(self) -> str:
         name = "Baseline (MLP)" if self.arch == "mlp" else "Fall Predictor (GRU)"
-        bounds = f"t1 = t2 = {self.t1}" if self.t1 == self.t2 else f"t1 = {self.t1}, t2 = {self.t2}"
+        t1, t2 = (_paper_term(t) for t in (self.t1, self.t2))
+        bounds = f"t1 = t2 = {t1}" if t1 == t2 else f"t1 = {t1}, t2 = {t2}"
         return f"{name} ({bounds})"
 
     @property
     def label_set(self) -> str:
-        return f"ablate_{parse_boundary(self.t1).canonical}_{parse_boundary(self.t2).canonical}"
+        return f"ablate_{parse_boundary(self.t1).slug}_{parse_boundary(self.t2).slug}"
+
+
+def _paper_term(expr: str) -> str:
+    """The table's spelling: the paper's "2T/3" for the onset-aware rule (see the footnote)."""
+    return "2T/3" if expr == T1_2T3 else expr
 
 
 ROWS = (
     AblationRow("unmasked_mlp_T-0.2", "mlp", "T-0.2", "T-0.2", False),
     AblationRow("unmasked_gru_T-0.2", "gru", "T-0.2", "T-0.2", False),
-    AblationRow("unmasked_gru_2T3", "gru", "2T/3", "2T/3", False),
-    AblationRow("masked_mlp_T-0.2", "mlp", "2T/3", "T-0.2", True),
-    AblationRow("masked_gru_T-0.1", "gru", "2T/3", "T-0.1", True),
-    AblationRow("masked_gru_T-0.2", "gru", "2T/3", "T-0.2", True),
-    AblationRow("masked_gru_T-0.4", "gru", "2T/3", "T-0.4", True),
+    AblationRow("unmasked_gru_2T3", "gru", T1_2T3, T1_2T3, False),
+    AblationRow("masked_mlp_T-0.2", "mlp", T1_2T3, "T-0.2", True),
+    AblationRow("masked_gru_T-0.1", "gru", T1_2T3, "T-0.1", True),
+    AblationRow("masked_gru_T-0.2", "gru", T1_2T3, "T-0.2", True),
+    AblationRow("masked_gru_T-0.4", "gru", T1_2T3, "T-0.4", True),
 )
 
 
@@ -81,7 +93,8 @@ def markdown_table(results: list[tuple[AblationRow, dict]]) -> str:
     first = results[0][1]
     lines += ["", f"Validation split: {first['n_episodes']} episodes, {first['n_falls']} falls, "
                   f"{first['n_safe_steps']} stable steps; threshold {first['threshold']:g}; stable = recovered "
-                  f"episodes and t <= {first['safe_until']} of falls for every row; LT = mean over detected falls."]
+                  f"episodes and t <= {first['safe_until']} of falls for every row; LT = mean over detected falls; "
+                  f"2T/3 stands for {T1_2T3} (T from the episode start, onset = its first factor onset)."]
     return "\n".join(lines) + "\n"
 
 

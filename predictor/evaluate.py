@@ -1,6 +1,10 @@
 """`falldata eval-predictor RUN_DIR DATASET`: FAR and lead time of a trained predictor.
 
-Metric definitions: predictor.metrics. By default the run's own validation episodes are
+Metric definitions: predictor.metrics. Stable steps of a fall are t <= `safe_until`, by
+default max(2T/3, onset): the label rule's t1 (falldata.labels), never before the
+episode's first factor onset, so the unperturbed walking before it always counts as
+stable; a plain "2T/3" (from the episode start) gives the old definition.
+By default the run's own validation episodes are
 evaluated (the dataset must be the one it was trained on); split="all" evaluates every
 valid episode of any dataset with the same feature set (e.g. a held-out one).
 
@@ -20,7 +24,7 @@ from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.labels import (
-    EXCLUDED, SAFE, Boundary, dataset_fps, episode_status, frame_labels, parse_boundary,
+    DEFAULT_T1, EXCLUDED, SAFE, Boundary, dataset_fps, episode_status, frame_labels, parse_boundary,
 )
 from predictor.batching import batches, chunks
 from predictor.data import Normalizer, Sequences, load_sequences
@@ -32,7 +36,7 @@ from predictor.threads import default_threads
 from predictor.train import EVAL_DIR, check_features, load_model, read_run_config
 
 SPLITS = ("val", "train", "all")
-DEFAULT_SAFE_UNTIL = "2T/3"
+DEFAULT_SAFE_UNTIL = DEFAULT_T1        # "max(2T/3, onset)", the label default's t1
 
 
 def predict(model: torch.nn.Module, normalizer: Normalizer, seqs: Sequences, batch_size: int = 1024) -> list[np.ndarray]:
@@ -88,7 +92,8 @@ def episode_predictions(run_dir: Path, dataset_dir: Path, split: str = "val",
     rows = {int(r["episode_index"]): r for r in episodes.iter_rows(named=True) if int(r["episode_index"]) in chosen}
     eval_labels = {
         e: frame_labels(int(r["length"]), fps, episode_status(bool(r["valid"]), bool(r["fell"])),
-                        r["impact_time_s"] if r["fell"] else None, safe_boundary, impact)
+                        r["impact_time_s"] if r["fell"] else None, safe_boundary, impact,
+                        onset_s=r.get("onset_s"))
         for e, r in rows.items()
     }
     seqs = load_sequences(dataset, feature_spec(dataset.manifest), eval_labels)
@@ -163,7 +168,8 @@ def eval_predictor(run_dir: Path, dataset_dir: Path, split: str = "val", thresho
         "mask_ambiguous": config["mask_ambiguous"],
         "safe_until": safe_until,
         "definitions": {
-            "stable_steps": f"recovered episodes: all steps; falls: t <= {safe_until} (t = frame_index / fps)",
+            "stable_steps": f"recovered episodes: all steps; falls: t <= {safe_until} (t = frame_index / fps, "
+                            f"onset = the episode's first factor onset, s from episode start)",
             "alarm": "fall_prob >= threshold at a step t <= T (post-impact steps ignored)",
             "far": "alarms on stable steps / stable steps",
             "lead_time": "T - first alarm time, per detected fall; mean over detected falls",

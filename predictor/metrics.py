@@ -2,8 +2,9 @@
 
 Definitions (one for every run, so ablation rows compare):
   * stable steps: safe under the evaluation segmentation - every step of a recovered
-    episode, and steps t <= 2T/3 of a falling one (`safe_until`, default "2T/3", the
-    paper's t1), whatever boundaries the model was trained with.
+    episode, and steps t <= t1 of a falling one (`safe_until`, default "max(2T/3, onset)",
+    the paper's t1 never before the first factor onset, see falldata.labels), whatever
+    boundaries the model was trained with.
   * an alarm is a step with fall_prob >= threshold; only steps t <= T count (post-impact
     steps are excluded, as in the labels).
   * FAR = alarms on stable steps / stable steps, over all evaluated episodes.
@@ -12,7 +13,7 @@ Definitions (one for every run, so ablation rows compare):
     alarm at t <= T is missed and has no lead time. lead_time_mean_s is over detected falls.
   * detected_before_0_1s_share = falls with lead time >= 0.1 s / all falls;
     missed_share = missed falls / all falls; early_alarm_share = falls whose first alarm
-    is on a stable step (t <= 2T/3: probably a false alarm rather than a detection).
+    is on a stable step (t <= t1: probably a false alarm rather than a detection).
 """
 
 from __future__ import annotations

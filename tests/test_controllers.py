@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from falldata.controllers import (
-    BASELINES, DAMPING_KD_NMS_PER_RAD, DAMPING_KP_NM_PER_RAD, PROTECTIVE_HISTORY, PROTECTIVE_OBS_DIM,
-    DampingController, DefaultPoseController, NominalController, OnnxController, actuator_ids,
-    apply_pd_command, default_joint_pos, default_pose, make_baseline, nominal_gains, rollout_protective_episode,
+    BASELINES, DAMPING_KD_NMS_PER_RAD, DAMPING_KP_NM_PER_RAD, G1_JOINT_VELOCITY_LIMIT_RAD_S, PROTECTIVE_HISTORY,
+    PROTECTIVE_OBS_DIM, DampingController, DefaultPoseController, GainScale, NominalController, OnnxController,
+    PdCommand, actuator_ids, apply_pd_command, bound_targets, default_joint_pos, default_pose, joint_velocity_limits,
+    make_baseline, nominal_gains, rollout_protective_episode,
 )
 from falldata.damage import DamageAccumulator, DamageLayout, format_table, summarise
 from falldata.dataset.reader import open_dataset
@@ -113,7 +114,9 @@ def test_saturated_wrist_dampers_chatter_but_stay_bounded(g1):
     rollout_protective_episode(g1, model, data, DampingController())
     end = np.abs(data.qvel[g1.dof_adr])
     strong = g1.torque_limit >= 25.0                                # never saturated at 2 rad/s
-    assert (end[strong] < 0.05 * start.max()).all()
+    # Without joint friction loss (holosoma's training model has none) the chattering wrist
+    # keeps its shoulder moving a little (0.13 rad/s after 0.8 s); with 0.3 N*m it was < 0.1.
+    assert (end[strong] < 0.1 * start.max()).all()
     assert end.max() <= start.max()
 
 
@@ -139,7 +142,8 @@ def test_default_pose_holds_its_targets(g1):
     model, data = _env(g1, height_m=2.0, gravity=False)
     rollout_protective_episode(g1, model, data, DefaultPoseController())
     np.testing.assert_allclose(data.qpos[g1.qpos_adr], default_pose(g1), atol=0.02)
-    assert np.abs(data.qvel[g1.dof_adr]).max() < 0.1
+    # No joint friction loss (as in training): the nominal PD settles to ~0.14 rad/s in 0.8 s.
+    assert np.abs(data.qvel[g1.dof_adr]).max() < 0.2
 
 
 # -- nominal -------------------------------------------------------------------------------------
@@ -189,7 +193,7 @@ def test_baselines_from_falling_states_measure_plausible_damage(g1, g1_policy, f
         for m in trials:
             # A falling 33 kg robot hits the ground: more than its weight, less than ~50x it.
             assert robot_weight_n < m.max_contact_force_n < 50 * robot_weight_n, name
-            assert 0.0 < m.max_ground_impulse_ns < 200.0, name
+            assert 0.0 < m.max_step_ground_impulse_ns <= m.cumulative_ground_impulse_ns < 2000.0, name
             assert 0.0 < m.max_joint_reaction_force_n < 1e5 and 0.0 < m.max_joint_torque_nm < 1e4, name
             assert m.max_torque_ratio > 0.0 and 0 <= m.max_joint_limit_violations <= g1.n_joints
     print("\n" + format_table({name: summarise(trials) for name, trials in results.items()}))
@@ -236,17 +240,20 @@ def test_g1_layout_protects_head_and_hands(g1):
 
 
 # -- ONNX protective policy -------------------------------------------------------------------------
-def _onnx(path, n_in: int, n_out: int = 29, metadata: dict | None = None):
+def _onnx(path, n_in: int, n_out: int = 29, metadata: dict | None = None, bias: float = 0.0):
+    """A policy whose action is `bias` on every joint, whatever it observes."""
     import json
 
     import onnx
     from onnx import TensorProto, helper
 
     weight = helper.make_tensor("W", TensorProto.FLOAT, [n_in, n_out], np.zeros(n_in * n_out, dtype=np.float32))
+    offset = helper.make_tensor("B", TensorProto.FLOAT, [n_out], np.full(n_out, bias, dtype=np.float32))
     graph = helper.make_graph(
-        [helper.make_node("MatMul", ["obs", "W"], ["action"])], "zero_policy",
+        [helper.make_node("MatMul", ["obs", "W"], ["zero"]), helper.make_node("Add", ["zero", "B"], ["action"])],
+        "constant_policy",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, n_in])],
-        [helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, n_out])], [weight])
+        [helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, n_out])], [weight, offset])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     for key, value in (metadata or {}).items():
@@ -281,6 +288,85 @@ def test_onnx_controller_observation_contract(g1, tmp_path):
     assert frames[-1][2 + 3 + 2] == pytest.approx(-1.0)                       # upright: gravity along -z
     metrics = rollout_protective_episode(g1, model, data, controller, n_steps=3)
     assert metrics.n_sim_steps == 3 * SUBSTEPS
+
+
+# -- joint velocity limits ------------------------------------------------------------------------
+def test_velocity_limit_table_covers_every_g1_joint_by_name(g1):
+    v = joint_velocity_limits(g1)
+    assert len(G1_JOINT_VELOCITY_LIMIT_RAD_S) == g1.n_joints == 29
+    by_name = dict(zip(g1.joint_names, v))
+    assert by_name["left_knee_joint"] == by_name["right_knee_joint"] == 20.0
+    assert by_name["left_hip_roll_joint"] == 20.0 and by_name["right_hip_pitch_joint"] == 32.0
+    assert by_name["waist_yaw_joint"] == 32.0 and by_name["left_wrist_pitch_joint"] == 22.0
+    assert by_name["right_elbow_joint"] == 37.0 and by_name["left_ankle_roll_joint"] == 30.0
+
+
+def test_a_far_target_is_clipped_to_q_plus_minus_v_max_dt(g1):
+    q, v, limits = default_joint_pos(g1), joint_velocity_limits(g1), g1.joint_range
+    knee, hip_yaw = g1.joint_names.index("left_knee_joint"), g1.joint_names.index("right_hip_yaw_joint")
+    up, down = bound_targets(q + 10.0, q, limits, v), bound_targets(q - 10.0, q, limits, v)
+    assert up[knee] == q[knee] + 20.0 * 0.02 and down[knee] == q[knee] - 20.0 * 0.02        # 0.669 +- 0.4 rad
+    assert up[hip_yaw] == q[hip_yaw] + 32.0 * 0.02 and down[hip_yaw] == q[hip_yaw] - 32.0 * 0.02
+    inside = (q + v * 0.02 <= limits[:, 1]) & (q - v * 0.02 >= limits[:, 0])
+    assert inside.sum() >= 20
+    np.testing.assert_array_equal(up[inside], (q + v * 0.02)[inside])
+    np.testing.assert_array_equal(down[inside], (q - v * 0.02)[inside])
+    # Where the window reaches past the position range, the range bounds it (ankle roll: +-0.26 rad).
+    capped = q + v * 0.02 > limits[:, 1]
+    np.testing.assert_array_equal(up[capped], limits[capped, 1])
+    ankle = g1.joint_names.index("left_ankle_roll_joint")
+    assert up[ankle] == limits[ankle, 1] and down[ankle] == limits[ankle, 0]
+    # A near target is untouched; a joint beyond its range gets the nearest range limit.
+    np.testing.assert_array_equal(bound_targets(q + 0.01, q, limits, v), q + 0.01)
+    beyond = q.copy()
+    beyond[knee] = limits[knee, 1] + 1.0
+    assert bound_targets(beyond, beyond, limits, v)[knee] == limits[knee, 1]
+
+
+def test_onnx_controller_bounds_its_targets_by_the_velocity_limits(g1, tmp_path):
+    # Action +100 on every joint: target = default + 25 rad before the bound.
+    controller = OnnxController(_onnx(tmp_path / "push.onnx", PROTECTIVE_OBS_DIM, bias=100.0))
+    model, data = _env(g1, height_m=2.0, gravity=False)
+    q = default_joint_pos(g1) + 0.05
+    data.qpos[g1.qpos_adr] = q
+    controller.reset(model, data, g1)
+    command = controller.targets_and_gains(model, data, g1)
+    v = joint_velocity_limits(g1)
+    np.testing.assert_array_equal(command.target_rad, np.minimum(q + v * 0.02, g1.joint_range[:, 1]))
+    knee = g1.joint_names.index("right_knee_joint")
+    assert command.target_rad[knee] == pytest.approx(0.669 + 0.05 + 0.4, abs=1e-12)
+
+
+# -- dynamics mismatch through the switch ------------------------------------------------------------
+class _GainSpy:
+    """Holds a fixed command and records the model's gains at every later control step."""
+
+    name = "spy"
+
+    def __init__(self, command: PdCommand):
+        self.command, self.seen = command, []
+
+    def reset(self, model, data, robot) -> None:
+        self._ids = actuator_ids(robot, model)
+
+    def targets_and_gains(self, model, data, robot) -> PdCommand:
+        self.seen.append((model.actuator_gainprm[self._ids, 0].copy(), -model.actuator_biasprm[self._ids, 2].copy()))
+        return self.command
+
+
+def test_rollout_multiplies_the_controllers_gains_by_the_mismatch_scale(g1):
+    kp, kd = nominal_gains(g1)
+    model, data = _env(g1, height_m=2.0, gravity=False)
+    spy = _GainSpy(PdCommand(default_joint_pos(g1), kp, kd))
+    rollout_protective_episode(g1, model, data, spy, n_steps=3, gain_scale=GainScale(0.5, 2.0))
+    for seen_kp, seen_kd in spy.seen[1:]:                 # the gains the previous step applied
+        np.testing.assert_allclose(seen_kp, 0.5 * kp, rtol=1e-12)
+        np.testing.assert_allclose(seen_kd, 2.0 * kd, rtol=1e-12)
+    spy = _GainSpy(PdCommand(default_joint_pos(g1), kp, kd))
+    rollout_protective_episode(g1, model, data, spy, n_steps=2)        # no mismatch: the controller's own
+    np.testing.assert_allclose(spy.seen[1][0], kp, rtol=1e-12)
+    assert GainScale.of_mismatches([{"stiffness_scale": 0.5, "damping_scale": 2.0},
+                                    {"stiffness_scale": 3.0, "damping_scale": 0.25}]) == GainScale(1.5, 0.5)
 
 
 def test_unknown_baseline_is_refused(g1_policy):

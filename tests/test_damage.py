@@ -56,7 +56,7 @@ def test_resting_box_contact_force_and_impulse_are_its_weight():
     _run(model, data, acc, 50)
     m = acc.metrics()
     assert m.max_contact_force_n == pytest.approx(mass * G, rel=0.01)
-    assert m.max_ground_impulse_ns == pytest.approx(mass * G * DT, rel=0.01)
+    assert m.max_step_ground_impulse_ns == pytest.approx(mass * G * DT, rel=0.01)
     assert m.contact_force_peak_n.tolist() == pytest.approx([mass * G], rel=0.01)
     assert not m.illegal_contact and m.max_self_contact_force_n == 0.0
     assert m.n_sim_steps == 50
@@ -72,9 +72,45 @@ def test_dropped_box_landing_impulse_is_bounded_by_its_momentum():
     momentum = mass * np.sqrt(2 * G * height)
     # The landing is spread over a few soft-contact steps: one step takes a share of m*v
     # (plus that step's weight), never more, and its force is well above the weight.
-    assert 0.2 * momentum < m.max_ground_impulse_ns <= momentum + mass * G * DT
+    assert 0.2 * momentum < m.max_step_ground_impulse_ns <= momentum + mass * G * DT
     assert m.max_contact_force_n > 5 * mass * G
-    assert m.max_contact_force_n * DT == pytest.approx(m.max_ground_impulse_ns)   # one link only
+    assert m.max_contact_force_n * DT == pytest.approx(m.max_step_ground_impulse_ns)   # one link only
+
+
+def test_cumulative_impulse_of_a_resting_box_is_its_weight_times_the_time():
+    mass, steps = 3.0, 120
+    model = _model(FLOOR + _box(0.1, mass))
+    data = _settled(model)
+    acc = DamageAccumulator(DamageLayout.from_model(model), model)
+    _run(model, data, acc, steps)
+    m = acc.metrics()
+    assert m.cumulative_ground_impulse_ns == pytest.approx(mass * G * steps * DT, rel=0.01)   # 3.53 N*s
+    assert m.max_step_ground_impulse_ns == pytest.approx(mass * G * DT, rel=0.01)             # 0.029 N*s
+    # Two boxes: the impulse is of the robot's *total* ground force, summed over steps.
+    model = _model(FLOOR + _box(0.1, mass, "a", -0.5) + _box(0.1, 2 * mass, "b", 0.5))
+    data = _settled(model)
+    acc = DamageAccumulator(DamageLayout.from_model(model), model)
+    _run(model, data, acc, steps)
+    m = acc.metrics()
+    assert m.cumulative_ground_impulse_ns == pytest.approx(3 * mass * G * steps * DT, rel=0.01)
+    assert m.max_step_ground_impulse_ns == pytest.approx(3 * mass * G * DT, rel=0.01)
+    acc.reset()                                # a new trial starts from zero
+    _run(model, data, acc, 10)
+    assert acc.metrics().cumulative_ground_impulse_ns == pytest.approx(3 * mass * G * 10 * DT, rel=0.01)
+
+
+def test_cumulative_impulse_of_a_dropped_box_balances_gravity_over_the_trial():
+    # From rest to rest, the ground's (upward) impulse cancels gravity's m*g*t: the landing
+    # spike counts in full, unlike the single-step J_step.
+    mass, height, steps = 2.0, 0.5, 500
+    model = _model(FLOOR + _box(0.1 + height, mass))
+    data = mujoco.MjData(model)
+    acc = DamageAccumulator(DamageLayout.from_model(model), model)
+    _run(model, data, acc, steps)
+    m = acc.metrics()
+    assert np.abs(data.qvel).max() < 1e-3                   # at rest again
+    assert m.cumulative_ground_impulse_ns == pytest.approx(mass * G * steps * DT, rel=0.01)
+    assert m.cumulative_ground_impulse_ns > 10 * m.max_step_ground_impulse_ns
 
 
 @pytest.mark.parametrize("cone", ["pyramidal", "elliptic"])
@@ -269,6 +305,9 @@ def test_summarise_gives_mean_std_and_illegal_share():
     assert s["illegal_contact_share"] == 0.25
     table = format_table({"damping": s})
     assert "| damping | 4 |" in table and "25%" in table and "250 ±" in table
+    assert "| J_step (N*s) | J_cum (N*s) |" in table.splitlines()[0]
+    assert s["cumulative_ground_impulse_ns"]["mean"] == pytest.approx(base.cumulative_ground_impulse_ns)
+    assert s["cumulative_ground_impulse_ns"]["mean"] == pytest.approx(5 * base.max_step_ground_impulse_ns, rel=0.01)
     assert summarise(trials[:1])["max_contact_force_n"]["std"] == 0.0
 
 

@@ -15,10 +15,14 @@ from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.eval_damage import eval_damage
 from falldata.features import PHYSICS_STATE_SPEC
-from falldata.init_states import (
-    REJECT_PENETRATION, REJECT_SELF_COLLISION, ValidityConfig, open_init_states, rejection_reason, sample_init,
+from falldata.controllers import (
+    DefaultPoseController, GainScale, actuator_ids, nominal_gains, rollout_protective_episode,
 )
-from falldata.replay import episode_model, restore_step
+from falldata.init_states import (
+    REJECT_PENETRATION, REJECT_SELF_COLLISION, Candidate, ValidityConfig, open_init_states, rejection_reason,
+    sample_init, state_gain_scales, write_init_set,
+)
+from falldata.replay import episode_model, mismatch_gain_scale, restore_step
 from falldata.simulator import reset_pose
 
 
@@ -119,6 +123,14 @@ def test_eval_damage_rows_and_bad_input(trained_small, tmp_path):
     assert delta["mean"] == pytest.approx(float((by["damping"] - by["nominal"]).mean()))
     assert delta["ci95"][0] <= delta["mean"] <= delta["ci95"][1]
     assert "Paired differences" in (init / "eval" / "damage.md").read_text()
+    # J in both forms: per trial, in the summaries and in the paired differences.
+    assert (trials["max_step_ground_impulse_ns"] > 0).all()
+    assert (trials["cumulative_ground_impulse_ns"] > trials["max_step_ground_impulse_ns"]).all()
+    for column in ("max_step_ground_impulse_ns", "cumulative_ground_impulse_ns"):
+        assert column in result["paired"]["damping"] and column in result["summaries"]["nominal"]
+    assert "J_step (N*s) | J_cum (N*s)" in (init / "eval" / "damage.md").read_text()
+    scales = open_init_states(init).states()
+    assert len(scales["stiffness_scale"]) == len(scales["physics_state"])
     with pytest.raises(FalldataError, match="unknown controller"):
         eval_damage(init, ["bogus"])
     not_onnx = tmp_path / "x.onnx"
@@ -138,6 +150,68 @@ def test_eval_damage_rows_and_bad_input(trained_small, tmp_path):
     (other / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(FalldataError, match="cannot read"):
         eval_damage(other, ["damping"], limit=1)
+
+
+MISMATCH = json.dumps([{"name": "dynamics_mismatch", "onset_s": 0.5, "planned_onset_s": 0.5, "realized": None,
+                         "params": {"stiffness_scale": 0.5, "damping_scale": 2.0, "com_direction_rad": 0.0,
+                                    "com_offset_m": 0.1}}])
+
+
+class _Recording(DefaultPoseController):
+    """The default-pose baseline, recording the actuator gains each control step finds."""
+
+    def reset(self, model, data, robot) -> None:
+        super().reset(model, data, robot)
+        self._ids, self.seen = actuator_ids(robot, model), []
+
+    def targets_and_gains(self, model, data, robot):
+        self.seen.append((model.actuator_gainprm[self._ids, 0].copy(), -model.actuator_biasprm[self._ids, 2].copy()))
+        return super().targets_and_gains(model, data, robot)
+
+
+def _mismatch_set(robot, default_q, out):
+    """Two standing states of one dynamics-mismatch episode: after its onset (1.0 s) and before it (0.2 s)."""
+    model = robot.model
+    data = mujoco.MjData(model)
+    reset_pose(robot, model, data, default_q, 0.78, 0.0)
+    state = np.zeros(mujoco.mj_stateSize(model, PHYSICS_STATE_SPEC))
+    mujoco.mj_getState(model, data, state, PHYSICS_STATE_SPEC)
+    candidates = [Candidate(state, np.zeros((5, 95)), MISMATCH, {"episode_index": 0, "frame_index": k,
+                                                                 "time_s": k * 0.02, "fall_prob": 0.9,
+                                                                 "time_to_impact_s": 0.5})
+                  for k in (50, 10)]
+    write_init_set(out, candidates, robot, 2, {"policy": "ppo"}, {"offered": 2, "kept": 2, "rejected": {}})
+    return open_init_states(out)
+
+
+def test_init_rows_carry_the_mismatch_gain_scales(robot, default_q, tmp_path):
+    states = _mismatch_set(robot, default_q, tmp_path / "mm").states()
+    assert states["stiffness_scale"].tolist() == [0.5, 1.0] and states["damping_scale"].tolist() == [2.0, 1.0]
+    assert state_gain_scales(states) == [GainScale(0.5, 2.0), GainScale(1.0, 1.0)]
+    older = {k: v for k, v in states.items() if k not in ("stiffness_scale", "damping_scale")}
+    assert state_gain_scales(older) == [GainScale(0.5, 2.0), GainScale(1.0, 1.0)]      # derived from factors_json
+    assert mismatch_gain_scale("[]", 1.0) == GainScale()
+
+
+def test_restored_mismatch_state_keeps_its_gain_scale_under_the_controller(robot, default_q, tmp_path):
+    init = _mismatch_set(robot, default_q, tmp_path / "mm")
+    states = init.states()
+    model = episode_model(robot, str(states["factors_json"][0]), float(states["time_s"][0]))
+    data = restore_step(model, states["physics_state"][0])
+    controller = _Recording()
+    rollout_protective_episode(robot, model, data, controller, n_steps=3, gain_scale=state_gain_scales(states)[0])
+    kp, kd = nominal_gains(robot)                        # the default-pose controller's own gains
+    for seen_kp, seen_kd in controller.seen[1:]:
+        np.testing.assert_allclose(seen_kp, 0.5 * kp, rtol=1e-12)
+        np.testing.assert_allclose(seen_kd, 2.0 * kd, rtol=1e-12)
+    # eval-damage reads the scales from the rows: setting them to 1 changes the trial.
+    scaled = eval_damage(init.root, ["default-pose"], workers=1, limit=1, out_dir=tmp_path / "e1")
+    states_file = init.root / init.manifest["files"][0]["file"]
+    pl.read_parquet(states_file).with_columns(
+        pl.lit(1.0).alias("stiffness_scale"), pl.lit(1.0).alias("damping_scale")).write_parquet(states_file)
+    unscaled = eval_damage(init.root, ["default-pose"], workers=1, limit=1, out_dir=tmp_path / "e2")
+    a, b = (r["summaries"]["default-pose"]["max_joint_torque_nm"]["mean"] for r in (scaled, unscaled))
+    assert a != pytest.approx(b, rel=1e-3)
 
 
 def test_state_that_does_not_restore_is_refused(robot):

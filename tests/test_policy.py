@@ -7,6 +7,7 @@ export under falldata.controllers' contract, and one PPO update.
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import mujoco
@@ -14,7 +15,9 @@ import numpy as np
 import pytest
 import torch
 
-from falldata.controllers import OnnxController, PROTECTIVE_OBS_DIM, default_joint_pos, nominal_gains
+from falldata.controllers import (
+    PROTECTIVE_OBS_DIM, GainScale, OnnxController, default_joint_pos, joint_velocity_limits, nominal_gains,
+)
 from falldata.damage import DamageLayout
 from falldata.features import PHYSICS_STATE_SPEC
 from policy.config import EnvConfig, NoiseConfig, PPOConfig, RandomizationConfig, RewardConfig
@@ -240,7 +243,8 @@ def test_exported_onnx_acts_like_the_torch_actor_under_the_contract(capsule_robo
     np.testing.assert_allclose(controller.last_observation, obs["policy"][0].numpy(), atol=1e-6)
     with torch.no_grad():
         action = env.bounded_action(actor(TensorDict({"policy": obs["policy"][:1]}, batch_size=[1])).numpy())[0]
-    np.testing.assert_allclose(command.target_rad, env.default_q + env.config.action_scale * action, atol=1e-5)
+    # The same target as the env's: position-bounded action, then the velocity bound at this q.
+    np.testing.assert_allclose(command.target_rad, env.bounded_target(data, action), atol=1e-5)
     assert np.all(command.target_rad >= capsule_robot.joint_range[:, 0] - 1e-6)
     assert np.all(command.target_rad <= capsule_robot.joint_range[:, 1] + 1e-6)
     np.testing.assert_array_equal(command.kp_nm_per_rad, env.kp)
@@ -249,6 +253,41 @@ def test_exported_onnx_acts_like_the_torch_actor_under_the_contract(capsule_robo
     np.testing.assert_array_equal(command.kd_nms_per_rad, np.where(legs, 10.0, nominal_kd))  # the env's kd, via ONNX
     nominal_env = FallEnv(replace(quiet_config(), leg_waist_kd_nms_per_rad=None), pool, capsule_robot)
     np.testing.assert_array_equal(nominal_env.kd, nominal_kd)
+
+
+def test_env_targets_are_bounded_by_the_joint_velocity_limits(capsule_robot, pool):
+    env = FallEnv(quiet_config(), pool, capsule_robot)
+    robot, data = capsule_robot, env.datas[0]
+    q = data.qpos[robot.qpos_adr].copy()
+    v = joint_velocity_limits(robot)
+    env.step(torch.full((2, 29), 100.0))                  # far beyond both bounds
+    target = data.ctrl[env.ids]
+    low, high = robot.joint_range[:, 0], robot.joint_range[:, 1]
+    np.testing.assert_array_equal(target, np.clip(q + v * 0.02, low, high))
+    free = q + v * 0.02 <= high
+    assert free.sum() >= 15
+    np.testing.assert_array_equal(target[free], (q + v * 0.02)[free])      # exactly q + v_max * dt
+    q = data.qpos[robot.qpos_adr].copy()
+    env.step(torch.full((2, 29), -100.0))
+    np.testing.assert_array_equal(data.ctrl[env.ids], np.clip(q - v * 0.02, low, high))
+
+
+def test_env_keeps_the_dynamics_mismatch_gain_scale(capsule_robot, pool):
+    mismatch = json.dumps([{"name": "dynamics_mismatch", "onset_s": 0.1, "params": {
+        "stiffness_scale": 0.5, "damping_scale": 2.0, "com_direction_rad": 0.0, "com_offset_m": 0.1}}])
+    n = len(pool)
+    mixed = replace(pool, factors_json=[mismatch] * n, time_s=np.full(n, 1.0),
+                    gain_scales=[GainScale(0.5, 2.0)] * n)
+    env = FallEnv(quiet_config(), mixed, capsule_robot)
+    plain = FallEnv(quiet_config(), pool, capsule_robot)
+    for model in env.models:
+        np.testing.assert_allclose(model.actuator_gainprm[env.ids, 0], 0.5 * env.kp, rtol=1e-12)
+        np.testing.assert_allclose(model.actuator_biasprm[env.ids, 1], -0.5 * env.kp, rtol=1e-12)
+        np.testing.assert_allclose(model.actuator_biasprm[env.ids, 2], -2.0 * env.kd, rtol=1e-12)
+        torso = capsule_robot.torso_body_id
+        offset = model.body_ipos[torso] - capsule_robot.model.body_ipos[torso]
+        np.testing.assert_allclose(offset, [0.1, 0.0, 0.0], atol=1e-12)          # the CoM offset stays too
+    np.testing.assert_allclose(plain.models[0].actuator_gainprm[plain.ids, 0], plain.kp, rtol=1e-12)
 
 
 def test_one_ppo_update_changes_the_actor(capsule_robot, pool, tmp_path):
@@ -265,8 +304,6 @@ def test_one_ppo_update_changes_the_actor(capsule_robot, pool, tmp_path):
 
 
 def test_train_policy_cli_exports_the_gains_it_trained_with(capsule_robot, tmp_path):
-    import json
-
     import onnx
     from typer.testing import CliRunner
 

@@ -17,10 +17,10 @@ from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
 from falldata.labels import AMBIGUOUS, EXCLUDED, FALLING, SAFE, label_dataset, open_labels
-from predictor.ablate import ROWS, ablate_predictor
+from predictor.ablate import ROWS, T1_2T3, ablate_predictor
 from predictor.batching import IGNORE, chunks, targets
 from predictor.data import Sequences, load_sequences, split_episodes
-from predictor.evaluate import eval_predictor, predict
+from predictor.evaluate import DEFAULT_SAFE_UNTIL, eval_predictor, predict
 from predictor.export import stream_onnx
 from predictor.features import feature_spec
 from predictor.metrics import EpisodePrediction, compute_metrics
@@ -244,16 +244,23 @@ def test_eval_writes_metrics_with_independent_counts(dataset_dir, gru_run):
     assert written["far"] == metrics["far"]
     dataset = open_dataset(dataset_dir)
     config = json.loads((gru_run / "config.json").read_text())
-    n_safe, n_falls = 0, 0
+    n_safe, n_safe_plain, n_falls = 0, 0, 0
     for e in config["split"]["val_episodes"]:
         row = dataset.episode_row(e)
         t = np.arange(row["length"]) / FPS
         if row["fell"]:
             n_falls += 1
-            n_safe += int((t <= 2 * row["impact_time_s"] / 3 + 1e-9).sum())
+            T, onset = row["impact_time_s"], row["onset_s"] or 0.0
+            n_safe += int((t <= min(max(2 * T / 3, onset), T) + 1e-9).sum())    # default: never before the onset
+            n_safe_plain += int((t <= 2 * T / 3 + 1e-9).sum())
         else:
             n_safe += row["length"]
+            n_safe_plain += row["length"]
     assert written["n_safe_steps"] == n_safe and written["n_falls"] == n_falls
+    assert written["safe_until"] == DEFAULT_SAFE_UNTIL == "max(2T/3, onset)"
+    # The plain 2T/3 (from the episode start, may precede the onset), asked for explicitly.
+    plain = eval_predictor(gru_run, dataset_dir, safe_until="2T/3", out_dir=gru_run / "eval_plain")
+    assert plain["n_safe_steps"] == n_safe_plain <= n_safe and plain["safe_until"] == "2T/3"
     assert 0.0 <= written["far"] <= 1.0
     csv_rows = (gru_run / "eval" / "threshold_sweep.csv").read_text().strip().splitlines()
     assert csv_rows[0].startswith("threshold,far,lead_time_mean_s") and len(csv_rows) == len(written["threshold_sweep"]) + 1
@@ -271,10 +278,13 @@ def test_ablation_reproduces_the_table_rows(dataset_dir, tmp_path):
     for row, line in zip(summary["rows"], body):
         metrics = json.loads((tmp_path / "ablation" / row["key"] / "eval" / "metrics.json").read_text())
         assert metrics["far"] == row["far"] and f"{100 * row['far']:.2f}%" in line
-        assert metrics["safe_until"] == "2T/3"                 # one FAR definition for every row
+        assert metrics["safe_until"] == DEFAULT_SAFE_UNTIL     # one FAR definition for every row
     # Unmasked rows train ambiguous steps as falling; label sets with t1 = t2 have none anyway.
     unmasked = json.loads((tmp_path / "ablation" / "unmasked_gru_2T3" / "config.json").read_text())
-    assert unmasked["mask_ambiguous"] is False and unmasked["labels"]["t1"] == unmasked["labels"]["t2"] == "2T/3"
+    assert unmasked["mask_ambiguous"] is False and unmasked["labels"]["t1"] == unmasked["labels"]["t2"] == T1_2T3
+    assert T1_2T3 == "max(2T/3, onset)"                          # the 2T/3 rows use the onset-aware rule
+    assert {r.label_set for r in ROWS} >= {"ablate_max_0.666667T_onset_T-0.1", "ablate_T-0.2_T-0.2"}
+    assert "| Fall Predictor (GRU) (t1 = 2T/3, t2 = T-0.1) |" in table
 
 
 def test_no_mask_trains_ambiguous_steps_as_falling(dataset_dir, tmp_path):

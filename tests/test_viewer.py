@@ -211,11 +211,12 @@ def test_dataset_source_gives_the_same_recording(episode, saved, tmp_path):
 
 
 def test_default_label_band_computed_from_the_impact_time(episode, saved):
-    """No label set in the dataset: the band is the default 2T/3, T-0.1 s one, up to the impact."""
+    """No label set in the dataset: the band is the default max(2T/3, onset), T-0.1 s one, up to the impact."""
     assert "computed" in saved["info"]["labels"]
     label = saved["rrd"]["entities"]["plots/prediction/label"]
     impact, steps = episode["row"]["impact_time_s"], len(episode["frame_index"])
-    expected = frame_labels(steps, 50.0, "fall", impact, parse_boundary(DEFAULT_T1), parse_boundary(DEFAULT_T2))
+    expected = frame_labels(steps, 50.0, "fall", impact, parse_boundary(DEFAULT_T1), parse_boundary(DEFAULT_T2),
+                            onset_s=episode["row"]["onset_s"])
     kept = expected >= 0                                         # post-impact steps carry no label
     np.testing.assert_array_equal(label["times_ns"], episode["frame_index"][kept] * STEP_NS)
     np.testing.assert_allclose(scalars(label)[:, 0], np.array([0.0, 0.5, 1.0])[expected[kept]])
