@@ -166,13 +166,15 @@ JSON_SCHEMAS = {
         ["timestamp", "height_m", "roll_rad", "pitch_rad"],
     ),
     TOPIC_EVENTS: _schema(
-        "falldata.Event", "A factor onset, the first non-foot ground impact, or the episode end",
+        "falldata.Event", "A factor onset, a non-foot contact without a fall, the fall's first non-foot contact, or the episode end",
         {"timestamp": _TIME, "time_s": {"type": "number"},
-         "kind": {"type": "string", "enum": ["factor_onset", "impact", "episode_end"]},
+         "kind": {"type": "string", "enum": ["factor_onset", "contact", "impact", "episode_end"]},
          "factor": {"type": "string"}, "params": {"type": "object"}, "planned_onset_s": {"type": ["number", "null"]},
          "realized": {"type": ["object", "null"]}, "body": {"type": ["string", "null"]},
          "geom": {"type": ["string", "null"]}, "sim_step": {"type": ["integer", "null"]},
-         "fell": {"type": "boolean"}, "valid": {"type": "boolean"}, "invalid_reason": {"type": ["string", "null"]}},
+         "fell": {"type": "boolean"}, "valid": {"type": "boolean"}, "invalid_reason": {"type": ["string", "null"]},
+         "peak_force_n": {"type": "number"}, "min_pelvis_height_m": {"type": "number"},
+         "became_fall": {"type": "boolean"}, "confirmed_by": {"type": ["string", "null"]}},
         ["timestamp", "time_s", "kind"],
     ),
     TOPIC_EPISODE: _schema(
@@ -377,6 +379,11 @@ def _events(row: dict, factors: list[dict], end_ns: int) -> list[tuple[int, dict
             "params": factor.get("params") or {}, "planned_onset_s": factor.get("planned_onset_s"),
             "realized": factor.get("realized"),
         }))
+    for contact in json.loads(row.get("contact_events_json") or "[]"):
+        if contact.get("became_fall"):
+            continue                      # the fall's own contact is the impact event below
+        t = _ns(contact["time_s"])
+        events.append((t, {"timestamp": _stamp(t), "time_s": t / 1e9, "kind": "contact", **contact}))
     if row.get("impact_time_s") is not None:
         t = _ns(row["impact_time_s"])
         events.append((t, {

@@ -57,6 +57,7 @@ DATASET_FIGURES = (
     "fig-combination-fall-rate",
     "fig-impact-time",
     "fig-impact-body",
+    "fig-fall-confirmation",
     "fig-fall-direction-polar",
     "fig-fall-direction-map",
 )
@@ -105,6 +106,11 @@ def factor_names(dataset: Dataset, episodes: pl.DataFrame) -> list[str]:
     return list(names) if names else sorted(c.removeprefix("factor.") for c in episodes.columns if c.startswith("factor."))
 
 
+def _count_outcome(episodes: pl.DataFrame, outcome: str) -> int:
+    """Episodes of one outcome class (datasets from before falldata 0.2 have no `outcome`: 0)."""
+    return int((episodes["outcome"] == outcome).sum()) if "outcome" in episodes.columns else 0
+
+
 def factor_table(episodes: pl.DataFrame, names: list[str]) -> pl.DataFrame:
     """Per factor, over valid episodes: with the factor at all, and as the only factor."""
     valid = episodes.filter(pl.col("valid"))
@@ -113,8 +119,10 @@ def factor_table(episodes: pl.DataFrame, names: list[str]) -> pl.DataFrame:
         has = valid.filter(pl.col(f"factor.{name}"))
         sole = has.filter(pl.col("n_factors") == 1)
         rows.append({"factor": name, "episodes": has.height, "falls": int(has["fell"].sum()),
-                     "sole_episodes": sole.height, "sole_falls": int(sole["fell"].sum())})
-    schema = {"factor": pl.String, **{c: pl.Int64 for c in ("episodes", "falls", "sole_episodes", "sole_falls")}}
+                     "sole_episodes": sole.height, "sole_falls": int(sole["fell"].sum()),
+                     "sole_recovered_contact": _count_outcome(sole, "recovered_contact")})
+    schema = {"factor": pl.String, **{c: pl.Int64 for c in ("episodes", "falls", "sole_episodes", "sole_falls",
+                                                              "sole_recovered_contact")}}
     table = _with_rate(pl.DataFrame(rows, schema=schema))
     sole_bounds = [wilson_interval(f, n) for f, n in zip(table["sole_falls"], table["sole_episodes"])]
     return table.with_columns(
@@ -173,6 +181,67 @@ def fall_directions(dataset: Dataset, episodes: pl.DataFrame) -> pl.DataFrame:
         tilt_rad=pl.Series(np.arccos(np.clip(np.cos(roll) * np.cos(pitch), -1.0, 1.0))),
         azimuth_rad=pl.Series(np.arctan2(np.sin(roll), np.sin(pitch) * np.cos(roll))),
     ).select(empty.columns)
+
+
+def window_end_heights(dataset: Dataset, episodes: pl.DataFrame) -> pl.DataFrame:
+    """Per valid fall: pelvis height (m) and tilt (rad) at the end of its confirmation window.
+
+    The window's end is T + window_s of the dataset's fall confirmation (falldata.falls),
+    read at the last recorded frame at or before it. Columns: episode_index, impact_body,
+    height_m, tilt_rad. Empty for datasets without a recorded confirmation window.
+    """
+    window_s = (dataset.manifest.get("config", {}).get("fall") or {}).get("window_s")
+    falls = episodes.filter(pl.col("valid") & pl.col("fell")).select("episode_index", "impact_time_s", "impact_body")
+    schema = {"episode_index": pl.Int64, "impact_body": pl.String, "height_m": pl.Float64, "tilt_rad": pl.Float64}
+    if window_s is None or falls.height == 0:
+        return pl.DataFrame(schema=schema)
+    fps = float(dataset.info["fps"])
+    target = falls.with_columns(end_frame=((pl.col("impact_time_s") + window_s) * fps + 1e-6).floor().cast(pl.Int64))
+    rows = (dataset.frames(["episode_index", "frame_index", "privileged.root_pos", "observation.pelvis_roll_pitch"])
+            .filter(pl.col("episode_index").is_in(falls["episode_index"].implode()))
+            .join(target.lazy().select("episode_index", "end_frame"), on="episode_index")
+            .filter(pl.col("frame_index") <= pl.col("end_frame"))
+            .group_by("episode_index")
+            .agg(pos=pl.col("privileged.root_pos").sort_by("frame_index").last(),
+                 pose=pl.col("observation.pelvis_roll_pitch").sort_by("frame_index").last())
+            .collect())
+    out = falls.join(rows, on="episode_index").sort("episode_index")
+    roll = out["pose"].arr.get(0).cast(pl.Float64).to_numpy()
+    pitch = out["pose"].arr.get(1).cast(pl.Float64).to_numpy()
+    return pl.DataFrame({
+        "episode_index": out["episode_index"], "impact_body": out["impact_body"],
+        "height_m": out["pos"].arr.get(2).cast(pl.Float64),
+        "tilt_rad": np.arccos(np.clip(np.cos(roll) * np.cos(pitch), -1.0, 1.0)),
+    }, schema=schema)
+
+
+def recovered_contact_heights(episodes: pl.DataFrame) -> np.ndarray:
+    """Lowest pelvis height (m) in the window of every contact that did not become a fall."""
+    if "contact_events_json" not in episodes.columns:
+        return np.zeros(0)
+    heights = [e["min_pelvis_height_m"] for raw in episodes.filter(pl.col("valid"))["contact_events_json"]
+               for e in json.loads(raw or "[]") if not e["became_fall"]]
+    return np.asarray(heights, dtype=np.float64)
+
+
+def plot_confirmation_heights(window_end: pl.DataFrame, contacts_min_m: np.ndarray, thresholds: dict) -> str:
+    """Pelvis height 1 s after each fall's first contact, and the lowest pelvis of contacts without a fall."""
+    fig, ax = plt.subplots(figsize=(7.5, 3.4))
+    bins = np.linspace(0.0, 0.9, 46)
+    if window_end.height or contacts_min_m.size:
+        ax.hist(window_end["height_m"].to_numpy(), bins=bins, color="tab:red", alpha=0.7,
+                label=f"falls: pelvis at window end ({window_end.height})")
+        ax.hist(contacts_min_m, bins=bins, color="tab:green", alpha=0.7,
+                label=f"contacts without a fall: lowest pelvis ({contacts_min_m.size})")
+        for name, value in thresholds.items():
+            ax.axvline(value, color="0.3", ls="--", lw=1)
+            ax.text(value, ax.get_ylim()[1] * 0.95, f" {name}", fontsize=8, va="top")
+        _legend_above(ax, 1)
+    else:
+        _placeholder(ax, "no falls and no contact events")
+    ax.set_xlabel("pelvis height [m]")
+    ax.set_ylabel("count")
+    return _png(fig)
 
 
 def direction_sectors(directions: pl.DataFrame) -> dict[str, int]:
@@ -491,7 +560,10 @@ def _counts_section(dataset: Dataset, episodes: pl.DataFrame) -> str:
         ("valid", "Valid episodes", n_valid),
         ("invalid", "Invalid episodes (diverged simulation, excluded below)", episodes.height - n_valid),
         ("falls", "Falls (valid episodes with a non-foot ground impact)", n_falls),
-        ("recoveries", "Recoveries (valid episodes without impact)", n_valid - n_falls),
+        ("recoveries", "Recoveries (valid episodes without a confirmed fall)", n_valid - n_falls),
+        ("recovered_contact", "  of which recovered with contact (a non-foot contact, then walked on)",
+         _count_outcome(valid, "recovered_contact")),
+        ("recovered", "  of which recovered without any non-foot contact", _count_outcome(valid, "recovered")),
         ("frames", f"Frames ({dataset.info.get('fps', '?')} Hz)", frames),
     ]
     body = "".join(f'<tr><td>{_e(label)}</td><td data-count="{key}">{value}</td></tr>' for key, label, value in rows)
@@ -514,11 +586,13 @@ def _factor_section(factors: pl.DataFrame, combinations: pl.DataFrame) -> str:
         f'<tr data-factor="{_e(r["factor"])}" data-episodes="{r["episodes"]}" data-falls="{r["falls"]}">'
         f'<td>{_e(r["factor"])}</td><td>{r["episodes"]}</td><td>{r["falls"]}</td><td>{_pct(r["fall_rate"])}</td>'
         f'<td>{_ci(r["rate_low"], r["rate_high"])}</td><td>{r["sole_episodes"]}</td><td>{r["sole_falls"]}</td>'
-        f'<td>{_pct(r["sole_fall_rate"])}</td></tr>'
+        f'<td>{_pct(r["sole_fall_rate"])}</td><td>{r["sole_recovered_contact"]}</td>'
+        f'<td>{r["sole_episodes"] - r["sole_falls"] - r["sole_recovered_contact"]}</td></tr>'
         for r in factors.iter_rows(named=True))
     factor_html = ('<table id="table-factors"><tr><th>factor</th><th>episodes</th><th>falls</th><th>fall rate</th>'
                    '<th>95% CI</th><th>episodes (only factor)</th><th>falls (only factor)</th>'
-                   f'<th>fall rate (only factor)</th></tr>{rows}</table>')
+                   '<th>fall rate (only factor)</th><th>recovered with contact (only factor)</th>'
+                   f'<th>recovered (only factor)</th></tr>{rows}</table>')
     combo_rows = "".join(
         f'<tr data-combination="{_e(r["combination"])}" data-episodes="{r["episodes"]}" data-falls="{r["falls"]}">'
         f'<td>{_e(r["combination"])}</td><td>{r["n_factors"]}</td><td>{r["episodes"]}</td><td>{r["falls"]}</td>'
@@ -598,6 +672,27 @@ def _predictor_section(pred: PredictorEval) -> str:
     return out
 
 
+def _confirmation_section(dataset: Dataset, episodes: pl.DataFrame) -> str:
+    """Are the falls falls? Pelvis height at the end of every fall's confirmation window."""
+    window_end = window_end_heights(dataset, episodes)
+    contacts = recovered_contact_heights(episodes)
+    fall = dataset.manifest.get("config", {}).get("fall") or {}
+    high = int((window_end["height_m"] > 0.6).sum()) if window_end.height else 0
+    upright_high = (int(((window_end["height_m"] > 0.6) & (window_end["tilt_rad"] < np.deg2rad(60))).sum())
+                    if window_end.height else 0)
+    thresholds = {k: v for k, v in (("fall below", fall.get("min_pelvis_height_m")),
+                                    ("resting below", fall.get("resting_pelvis_height_m"))) if v is not None}
+    text = (f"{window_end.height} falls: {high} with the pelvis above 0.6 m at the end of the confirmation window "
+            f"({fall.get('window_s', '?')} s after the first non-foot contact), {upright_high} of them upright "
+            f"(pelvis tilt below 60°). {contacts.size} non-foot contacts were not followed by a fall.")
+    return ('<h2 id="confirmation">Fall confirmation</h2>'
+            f'<p data-window-end-high="{high}">{_e(text)}</p>'
+            + _figure("fig-fall-confirmation", plot_confirmation_heights(window_end, contacts, thresholds),
+                      "Pelvis height after contacts",
+                      "Red: pelvis height at the end of each fall's confirmation window. Green: lowest pelvis "
+                      "height within the window of each contact that the robot recovered from."))
+
+
 def render_report(dataset: Dataset, predictor: PredictorEval | None = None) -> str:
     """The complete HTML page as a string."""
     episodes = dataset.episodes()
@@ -614,6 +709,7 @@ def render_report(dataset: Dataset, predictor: PredictorEval | None = None) -> s
         + _counts_section(dataset, episodes)
         + _factor_section(factor_table(episodes, names), combination_table(episodes))
         + _impact_section(episodes, directions)
+        + _confirmation_section(dataset, episodes)
         + (_predictor_section(predictor) if predictor is not None else "")
     )
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>falldata report: {_e(dataset.root.resolve().name)}'

@@ -536,8 +536,8 @@ def episode_labels(episode: EpisodeData, name: str = "default") -> tuple[np.ndar
     """Per-step labels (0 safe, 1 ambiguous, 2 falling, -1 excluded) and where they came from.
 
     The dataset's label set `name` when there is one; for `default` without a label set,
-    the default band (safe t <= 2T/3, ambiguous <= T - 0.1 s, falling to the impact T) is
-    computed from the episode's impact time, as `falldata label` would.
+    the default band (safe t <= max(2T/3, onset), ambiguous <= T - 0.1 s, falling to the
+    impact T) is computed from the episode's impact and onset times, as `falldata label` would.
     """
     from falldata.labels import (DEFAULT_T1, DEFAULT_T2, available_label_sets, episode_status, frame_labels,
                                  open_labels, parse_boundary)
@@ -557,7 +557,8 @@ def episode_labels(episode: EpisodeData, name: str = "default") -> tuple[np.ndar
     if status == "fall" and impact is None:
         raise FalldataError(f"episode {episode.episode_index} fell but has no impact time")
     length = int(episode.frame_index.max()) + 1
-    labels = frame_labels(length, episode.fps, status, impact, parse_boundary(DEFAULT_T1), parse_boundary(DEFAULT_T2))
+    labels = frame_labels(length, episode.fps, status, impact, parse_boundary(DEFAULT_T1), parse_boundary(DEFAULT_T2),
+                          onset_s=row.get("onset_s"))
     return labels[episode.frame_index], f"default band (t1 {DEFAULT_T1}, t2 {DEFAULT_T2}) computed, no label set"
 
 
@@ -816,12 +817,24 @@ def _log_plots(log: _Logger, episode: EpisodeData, limits: np.ndarray) -> None:
             log.static(f"plots/events/{factor['name']}", rr.SeriesPoints(
                 names=[f"onset: {factor['name']}"], markers=["diamond"], marker_sizes=[6.0]))
             log.at(f"plots/events/{factor['name']}", float(factor["onset_s"]), rr.Scalars(0.0))
+    stumbles = [e for e in contact_events(episode.row) if not e.get("became_fall")]
+    if stumbles:
+        log.static("plots/events/contact", rr.SeriesPoints(names=["contact, no fall"], markers=["circle"],
+                                                           marker_sizes=[6.0]))
+        for event in stumbles:
+            log.at("plots/events/contact", float(event["time_s"]), rr.Scalars(0.0))
     impact = episode.row.get("impact_time_s")
     if impact is not None:
         log.static("plots/events/impact", rr.SeriesPoints(names=[f"impact: {episode.row.get('impact_body')}"],
                                                           markers=["cross"], marker_sizes=[9.0],
                                                           colors=[_rgba8(IMPACT_RGBA)]))
         log.at("plots/events/impact", float(impact), rr.Scalars(0.0))
+
+
+def contact_events(row: dict) -> list[dict]:
+    """The episode's recorded non-foot contacts (falldata.falls), [] for datasets without them."""
+    raw = row.get("contact_events_json")
+    return json.loads(raw) if raw else []
 
 
 def _log_impact(log: _Logger, episode: EpisodeData, poses: np.ndarray) -> None:
@@ -847,13 +860,18 @@ def _log_events(log: _Logger, episode: EpisodeData, labels: np.ndarray | None) -
         for k in changes:
             rows.append((float(log.times_s[k]), "DEBUG", f"label: {LABEL_TEXT.get(int(labels[k]), labels[k])}"))
     row = episode.row
+    for event in contact_events(row):
+        if not event.get("became_fall"):
+            rows.append((float(event["time_s"]), "INFO",
+                         f"contact, no fall: {event['body']} (geom {event.get('geom')}), peak "
+                         f"{event.get('peak_force_n', 0):.0f} N, lowest pelvis {event.get('min_pelvis_height_m', 0):.2f} m"))
     if row.get("impact_time_s") is not None:
         rows.append((float(row["impact_time_s"]), "WARN",
                      f"impact: {row.get('impact_body')} (geom {row.get('impact_geom')}) hits the ground"))
     if not row.get("valid", True):
         end = f"invalid: {row.get('invalid_reason')}"
     else:
-        end = "fell" if row.get("fell") else "recovered"
+        end = row.get("outcome") or ("fell" if row.get("fell") else "recovered")
     rows.append((float(log.times_s[-1]), "INFO", f"episode end ({end})"))
     rows.sort(key=lambda r: r[0])
     times = np.array([r[0] for r in rows])

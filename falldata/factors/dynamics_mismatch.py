@@ -1,4 +1,15 @@
-"""Dynamics mismatch: PD stiffness/damping scaled, and the torso's CoM moved horizontally."""
+"""Dynamics mismatch: PD stiffness/damping scaled, and the torso's CoM moved horizontally.
+
+It acts from the factor's onset, like every other factor, not from the episode start. A
+mismatch is a property of the robot, but a robot that is mismatched from its first step
+would spend the 1-2.5 s warm-up (meant as nominal walking) already perturbed, and its
+falls would have no defined onset for the labels (t1 >= onset) and the per-factor tables.
+Switching at onset models a change the controller did not expect (a payload shifted, an
+actuator's gains drifting after a thermal limit, a firmware gain table swapped). Once
+applied it stays for the rest of the episode, and a protective episode started from one
+of its states keeps it: the protective controller's gains are scaled by the same factors
+(falldata.controllers.GainScale), the CoM offset is part of the restored model.
+"""
 
 from __future__ import annotations
 
