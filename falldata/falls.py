@@ -2,8 +2,9 @@
 
 A shank that grazes the floor in a deep recovery step, or a knee that brushes a trip
 obstacle, is a contact but not a fall: the robot walks on. So the first non-foot contact
-only opens a *confirmation window* of `window_s` (1 s). At the window's end the state
-decides: the episode is a fall, with impact time T = that contact's sim step, when
+only opens a *confirmation window* of `window_s` (1 s). The end of the window decides:
+the episode is a fall, with impact time T = that contact's sim step, unless the robot has
+been *up* for the last `settle_s` (0.2 s) of the window. It is down in a state where
 
   * the pelvis is below `min_pelvis_height_m` (0.45 m), or
   * the pelvis is tilted more than `max_tilt_rad` (60 deg) from upright, or
@@ -15,7 +16,10 @@ lowest pelvis height) of an episode that goes on, and the next non-foot contact 
 new window.
 
 Why the end of the window and not the first low point: the walking policy comes back
-from remarkably deep excursions. On a first look at 480 episodes, robots whose pelvis
+from remarkably deep excursions. Why the last 0.2 s and not the last instant: a robot
+thrashing on the ground (stiff mismatched gains and a long delay) can be momentarily
+airborne and upright at the window's end; on a 2,048-episode dataset, an instant test let
+nine such contacts (pelvis down to 0.06 m) pass as recoveries. On a first look at 480 episodes, robots whose pelvis
 dipped to 0.37-0.44 m after a knee contact (2.1 kN) or tilted past 60 deg stood at
 0.74-0.83 m one second later; a "first drop below a threshold" rule called those falls.
 
@@ -46,6 +50,7 @@ class FallConfirmConfig:
     min_pelvis_height_m: float = 0.45     # pelvis origin above the ground plane
     max_tilt_rad: float = float(np.deg2rad(60.0))   # pelvis z axis from vertical
     resting_pelvis_height_m: float = 0.6  # below it, a part still touching the world = resting on it
+    settle_s: float = 0.2                 # "up" at the window's end = up for this long before it
 
 
 def pelvis_tilt_rad(quat_wxyz: np.ndarray) -> float:
@@ -80,7 +85,8 @@ class FallConfirmer:
 
     The simulator calls `open` at the sim step of a non-foot contact (when `is_open` is
     False and no fall is confirmed) and `update` once per control step with the state at
-    its end; the first update at or after the window's end decides. `events` holds every
+    its end; the first update at or after the window's end decides, from the last time
+    the robot was down (`down_reason`). `events` holds every
     contact, the fall's own last.
     """
 
@@ -88,6 +94,7 @@ class FallConfirmer:
     events: list[ContactEvent] = field(default_factory=list)
     pending: ContactEvent | None = None
     fall: ContactEvent | None = None
+    _last_down: tuple[float, str] | None = field(default=None, repr=False)   # (time s, reason) in the window
 
     @property
     def is_open(self) -> bool:
@@ -98,6 +105,7 @@ class FallConfirmer:
         return self.fall is not None
 
     def open(self, sim_step: int, sim_dt_s: float, body: str, geom: str | None) -> None:
+        self._last_down = None
         self.pending = ContactEvent(time_s=sim_step * sim_dt_s, sim_step=sim_step, body=body, geom=geom)
 
     def update(self, time_s: float, pelvis_height_m: float, tilt_rad: float, nonfoot_contact: bool,
@@ -109,22 +117,31 @@ class FallConfirmer:
         event.peak_force_n = max(event.peak_force_n, float(nonfoot_force_n))
         event.min_pelvis_height_m = min(event.min_pelvis_height_m, float(pelvis_height_m))
         c = self.config
+        reason = self.down_reason(pelvis_height_m, tilt_rad, nonfoot_contact)
+        if reason is not None:
+            self._last_down = (time_s, reason)
         if time_s < event.time_s + c.window_s - 1e-9:
             return None
-        if pelvis_height_m < c.min_pelvis_height_m:
-            reason = "pelvis_height"
-        elif tilt_rad > c.max_tilt_rad:
-            reason = "tilt"
-        elif nonfoot_contact and pelvis_height_m < c.resting_pelvis_height_m:
-            reason = "resting_contact"
-        else:
+        last_down, self._last_down = self._last_down, None
+        if last_down is None or time_s - last_down[0] >= c.settle_s - 1e-9:
             self.pending = None
             self.events.append(event)
             return "recovered"
-        event.became_fall, event.confirmed_by = True, reason
+        event.became_fall, event.confirmed_by = True, last_down[1]
         self.pending, self.fall = None, event
         self.events.append(event)
         return "fall"
+
+    def down_reason(self, pelvis_height_m: float, tilt_rad: float, nonfoot_contact: bool) -> str | None:
+        """Why the robot is down in this state (a loss of support), or None if it is up."""
+        c = self.config
+        if pelvis_height_m < c.min_pelvis_height_m:
+            return "pelvis_height"
+        if tilt_rad > c.max_tilt_rad:
+            return "tilt"
+        if nonfoot_contact and pelvis_height_m < c.resting_pelvis_height_m:
+            return "resting_contact"
+        return None
 
     def close_unresolved(self) -> None:
         """At the episode's last step: a window still open is kept as a contact event, not a fall."""

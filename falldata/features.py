@@ -55,7 +55,7 @@ def frame_features(robot: RobotModel) -> dict[str, Feature]:
         "peak.protected_contact_force_n": Feature("float32", (len(robot.protected_names),), robot.protected_names, "N",
                                                   "max |ground contact force| on protected geoms (head, hands)"),
         "peak.ground_impulse_ns": Feature("float32", (1,), ("impulse",), "N*s",
-                                          "max over substeps of |total ground reaction force| * dt"),
+                                          "J_step of the step: max over its substeps of |vector sum of all ground contact forces| * dt"),
     }
 
 

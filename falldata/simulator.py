@@ -515,9 +515,9 @@ def _record_peaks_batch(batch: _Batch, sel, rows) -> None:
     s = batch.sensor[sel]                                               # [n, sub, nsensordata]
     B["peak.joint_torque_nm"][rows] = np.abs(s[:, :, batch.torque_adr]).max(axis=1)
     B["peak.joint_limit_torque_nm"][rows] = np.abs(s[:, :, batch.limit_adr]).max(axis=1)
-    force = _norm3(*(s[:, :, adr] for adr in batch.contact_force_adr))  # [n, sub, body + protected geom]
+    components = [s[:, :, adr] for adr in batch.contact_force_adr]     # 3 x [n, sub, body + protected geom]
+    force = _norm3(*components)
     force_peak = force.max(axis=1)
-    body_norm = force[:, :, :batch.n_bodies]
     B["peak.contact_force_n"][rows] = force_peak[:, :batch.n_bodies]
     cfrc = batch.cfrc[sel][:, :, batch.body_ids]                        # [n, sub, body, 6]
     B["peak.joint_reaction_force_n"][rows] = _norm3(cfrc[..., 3], cfrc[..., 4], cfrc[..., 5]).max(axis=1)
@@ -529,9 +529,11 @@ def _record_peaks_batch(batch: _Batch, sel, rows) -> None:
         for geom, part in enumerate(batch.protected_part):
             np.maximum(per_part[:, part], protected[:, geom], out=per_part[:, part])
     B["peak.protected_contact_force_n"][rows] = per_part
-    # Net forces are in each sensor's first-contact frame; the total ground reaction is
-    # bounded by the sum of per-body magnitudes, which is what an impulse peak should catch.
-    B["peak.ground_impulse_ns"][rows] = (body_norm.sum(axis=2).max(axis=1) * SIM_DT_S)[:, None]
+    # J_step (falldata.damage): |vector sum of the ground forces on all bodies| * dt, the largest
+    # of the step's substeps. The contact sensors' net forces are world-frame vectors
+    # (reduce = netforce), so the bodies' forces add up to the total ground reaction.
+    total = _norm3(*(c[:, :, :batch.n_bodies].sum(axis=2) for c in components))   # [n, sub]
+    B["peak.ground_impulse_ns"][rows] = (total.max(axis=1) * SIM_DT_S)[:, None]
 
 
 class FallSimulator:

@@ -57,6 +57,19 @@ def test_down_at_the_end_of_the_window_is_a_fall_at_the_first_contact(state, rea
     assert c.fall.time_s == pytest.approx(601 * SIM_DT_S)     # T is the contact, not the confirmation
 
 
+def test_up_only_at_the_last_instant_is_still_a_fall():
+    """A robot thrashing on the ground, momentarily upright at the window's end: down 0.1 s before it."""
+    c = FallConfirmer()
+    c.open(sim_step=300, sim_dt_s=SIM_DT_S, body="left_shoulder_yaw_link", geom=None)
+    states = [(0.08, 95.0, True)] * 44 + [(0.55, 30.0, False)] * 6          # up for the last 0.12 s only
+    verdict, _ = _feed(c, 1.5, states)
+    assert verdict == "fall" and c.fall.confirmed_by == "pelvis_height"
+    c2 = FallConfirmer()
+    c2.open(sim_step=300, sim_dt_s=SIM_DT_S, body="left_shoulder_yaw_link", geom=None)
+    states = [(0.08, 95.0, True)] * 35 + [(0.74, 5.0, False)] * 15          # up for the last 0.3 s
+    assert _feed(c2, 1.5, states)[0] == "recovered"
+
+
 def test_leaning_on_an_obstacle_while_standing_is_not_resting_on_it():
     c = FallConfirmer()
     c.open(sim_step=100, sim_dt_s=SIM_DT_S, body="left_knee_link", geom=None)

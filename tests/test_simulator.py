@@ -20,6 +20,7 @@ from falldata.config import EpisodeConfig, GenerateConfig
 from falldata.episode import EpisodeSpec, FactorDraw
 from falldata.factors import FACTORS
 from falldata.factors.foot_trip import apply_trip_geometry
+from falldata.damage import DamageLayout, contact_forces, ground_impulse_ns, link_ground_forces
 from falldata.falls import FallConfirmConfig
 from falldata.features import PHYSICS_STATE_SPEC
 from falldata.nominal import CONTROL_DT_S
@@ -314,15 +315,20 @@ def test_peak_columns_are_the_substep_maxima_and_torques_respect_limits(robot, p
     default, scale = policy.contract.default_joint_pos, policy.contract.action_scale
     targets = default + scale * f["action"].astype(np.float64)
     model, data = helpers.fresh_copy(robot)
+    layout = DamageLayout.from_robot(robot)
     for k in range(res.length):
         mujoco.mj_setState(model, data, f["physics_state"][k], PHYSICS_STATE_SPEC)
         data.ctrl[:] = targets[k]
-        tau, lim, contact = [], [], []
+        tau, lim, contact, j_step = [], [], [], []
         for _ in range(SUBSTEPS):
             mujoco.mj_step(model, data)
             tau.append(np.abs(data.qfrc_actuator[robot.dof_adr]))
             lim.append(np.abs(data.sensordata[robot.limit_torque_adr]))
             contact.append(np.linalg.norm(data.sensordata[robot.body_contact_adr[:, 1:4]], axis=1))
+            # J_step as falldata.damage computes it, from MuJoCo's contact list (not the sensors)
+            links = link_ground_forces(contact_forces(model, data), layout, len(layout.link_names))
+            j_step.append(ground_impulse_ns(links, SIM_DT_S))
+        assert f["peak.ground_impulse_ns"][k, 0] == pytest.approx(max(j_step), rel=1e-4, abs=1e-6)
         np.testing.assert_array_equal(f["peak.joint_torque_nm"][k], np.max(tau, axis=0).astype(np.float32))
         np.testing.assert_array_equal(f["peak.joint_limit_torque_nm"][k], np.max(lim, axis=0).astype(np.float32))
         np.testing.assert_array_equal(f["peak.contact_force_n"][k], np.max(contact, axis=0).astype(np.float32))
