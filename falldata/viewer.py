@@ -871,7 +871,8 @@ def _log_events(log: _Logger, episode: EpisodeData, labels: np.ndarray | None) -
     if not row.get("valid", True):
         end = f"invalid: {row.get('invalid_reason')}"
     else:
-        end = row.get("outcome") or ("fell" if row.get("fell") else "recovered")
+        end = "fell" if row.get("fell") else (
+            "recovered after a non-foot contact" if row.get("outcome") == "recovered_contact" else "recovered")
     rows.append((float(log.times_s[-1]), "INFO", f"episode end ({end})"))
     rows.sort(key=lambda r: r[0])
     times = np.array([r[0] for r in rows])

@@ -16,6 +16,8 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import pytest
 
+from falldata.config import EpisodeConfig
+
 from falldata.dataset.reader import open_dataset
 from falldata.dataset.validate import validate_dataset
 from falldata.errors import FalldataError
@@ -75,8 +77,11 @@ def test_episode_metadata_records_factors_and_impact(reference):
         if row["fell"]:
             assert row["impact_time_s"] > 0 and row["impact_body"] not in ("left_ankle_roll_link", "right_ankle_roll_link")
             assert abs(row["impact_time_s"] - row["impact_sim_step"] * 0.005) < 1e-9
-            # The episode stops 0.5 s after impact (to the 20 ms control step).
-            assert row["duration_s"] == pytest.approx(row["impact_time_s"] + 0.5, abs=0.021)
+            # The episode stops post_impact_s (1 s, the confirmation window) after impact (to the 20 ms step).
+            assert row["duration_s"] == pytest.approx(row["impact_time_s"] + EpisodeConfig().post_impact_s, abs=0.021)
+            assert row["outcome"] == "fall" and json.loads(row["contact_events_json"])[-1]["became_fall"]
+        else:
+            assert row["outcome"] in ("recovered", "recovered_contact", "invalid")
         assert row["policy_sha256"] and row["robot_sha256"]
 
 
