@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterable, Mapping, Protocol
 
@@ -390,6 +390,10 @@ def rollout_protective_episode(
 ) -> DamageMetrics:
     """Switch to `controller` at the current state, run n_steps x 4 substeps, return the damage.
 
+    A trial whose simulation diverges (MuJoCo's bad-qacc warning, or a non-finite state,
+    which also ends it) comes back with `diverged` set; eval-damage leaves it out of the
+    tables and counts it.
+
     `model` is the env's own copy: its PD gains are edited during the episode and restored
     after it. Every command's gains are multiplied by `gain_scale`, the state's dynamics
     mismatch (falldata.replay.mismatch_gain_scale), which the controller's gains would
@@ -405,6 +409,8 @@ def rollout_protective_episode(
     acc.reset()
     ids = actuator_ids(robot, model)
     saved = model.actuator_gainprm[ids].copy(), model.actuator_biasprm[ids].copy()
+    badqacc = data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+    warnings_before = badqacc.number
     try:
         controller.reset(model, data, robot)
         for step in range(n_steps):
@@ -413,7 +419,11 @@ def rollout_protective_episode(
                 mujoco.mj_step(model, data)
                 acc.update(data)
             if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
-                raise FalldataError(f"protective episode with {controller.name!r} diverged at control step {step}")
+                break                                   # diverged: flagged below, stepping stops
     finally:
         model.actuator_gainprm[ids], model.actuator_biasprm[ids] = saved
-    return acc.metrics()
+    metrics = acc.metrics()
+    finite = bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
+    if badqacc.number > warnings_before or not finite:
+        metrics = replace(metrics, diverged=True)
+    return metrics

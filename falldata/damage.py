@@ -339,6 +339,9 @@ class DamageMetrics:
     joint_reaction_peak_n: np.ndarray = field(repr=False)     # [L]
     contact_force_peak_n: np.ndarray = field(repr=False)      # [L]
     illegal_steps_by_part: dict[str, int] = field(default_factory=dict)
+    #: MuJoCo warned of a bad qacc (the simulation diverged, then may have come back finite
+    #: with nonsense peaks of MN): such a trial is recorded but left out of the tables.
+    diverged: bool = False
 
 
 class DamageAccumulator:

@@ -108,15 +108,26 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
             for result in pool.map(_run_trials, [name] * len(batches), batches):
                 trials.extend(result)
                 advance(len(result))
-            summaries[name] = summarise([_Metrics(t) for t in trials])
+            summaries[name] = summarise([_Metrics(t) for t in trials if not t["diverged"]])
+            summaries[name]["diverged_trials"] = sum(bool(t["diverged"]) for t in trials)
             per_controller[name] = trials
     out_dir = Path(out_dir) if out_dir else Path(init_dir) / "eval"
     reference = controllers[0]
-    paired = {name: {column: paired_difference([t[column] for t in per_controller[reference]],
-                                               [t[column] for t in trials])
-                     for column, _ in TABLE_COLUMNS}
-              for name, trials in per_controller.items() if name != reference}
+    # Pairs on the states where neither trial diverged.
+    paired = {}
+    for name, trials in per_controller.items():
+        if name == reference:
+            continue
+        kept = [i for i, (a, b) in enumerate(zip(per_controller[reference], trials))
+                if not (a["diverged"] or b["diverged"])]
+        paired[name] = {column: paired_difference([per_controller[reference][i][column] for i in kept],
+                                                  [trials[i][column] for i in kept])
+                        for column, _ in TABLE_COLUMNS}
     table = format_table(summaries)
+    diverged = {name: s["diverged_trials"] for name, s in summaries.items() if s["diverged_trials"]}
+    if diverged:
+        table += ("\n\nLeft out, diverged (MuJoCo bad-qacc warning): "
+                  + ", ".join(f"{name} {k} trial{'s' if k != 1 else ''}" for name, k in diverged.items()))
     if paired:
         table += "\n\nPaired differences (same states; mean [95% bootstrap interval]):\n\n"
         table += format_paired_table(reference, paired)

@@ -374,3 +374,27 @@ def test_unknown_baseline_is_refused(g1_policy):
         make_baseline("flail", g1_policy)
     with pytest.raises(FalldataError, match="needs the nominal policy"):
         make_baseline("nominal")
+
+
+def test_a_diverging_protective_episode_is_flagged_not_averaged(g1):
+    """A controller with absurd gains makes MuJoCo warn of a bad qacc: the trial says so."""
+    from falldata.controllers import PdCommand
+
+    class Absurd:
+        name = "absurd"
+
+        def reset(self, model, data, robot):
+            pass
+
+        def targets_and_gains(self, model, data, robot):
+            n = robot.n_joints
+            return PdCommand(target_rad=robot.joint_range[:, 1].copy(), kp_nm_per_rad=np.full(n, 1e12),
+                             kd_nms_per_rad=np.full(n, -1e9))
+
+    model, data = _env(g1, height_m=2.0, gravity=False)
+    model.jnt_actfrcrange[:] = 0.0                      # no torque clipping: let it blow up
+    model.jnt_actfrclimited[:] = 0
+    metrics = rollout_protective_episode(g1, model, data, Absurd(), n_steps=5)
+    assert metrics.diverged
+    model2, data2 = _env(g1, height_m=2.0, gravity=False)
+    assert not rollout_protective_episode(g1, model2, data2, DampingController(), n_steps=5).diverged
