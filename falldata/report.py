@@ -559,7 +559,7 @@ def _counts_section(dataset: Dataset, episodes: pl.DataFrame) -> str:
         ("episodes", "Episodes", episodes.height),
         ("valid", "Valid episodes", n_valid),
         ("invalid", "Invalid episodes (diverged simulation, excluded below)", episodes.height - n_valid),
-        ("falls", "Falls (valid episodes with a non-foot ground impact)", n_falls),
+        ("falls", "Falls (a non-foot contact, then down 1 s later: falldata.falls)", n_falls),
         ("recoveries", "Recoveries (valid episodes without a confirmed fall)", n_valid - n_falls),
         ("recovered_contact", "  of which recovered with contact (a non-foot contact, then walked on)",
          _count_outcome(valid, "recovered_contact")),
