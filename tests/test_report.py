@@ -305,7 +305,9 @@ def test_renders_in_headless_chromium(report, tmp_path):
     url = report.resolve().as_uri()
     dom = Page(_chromium(url, "--dump-dom").stdout)
     assert {a["id"] for tag, a in dom.tags if tag == "figure"} == set(DATASET_FIGURES) | set(PREDICTOR_FIGURES)
-    assert len([a for a in dom.images() if a.get("src", "").startswith("data:image/png;base64,")]) == 8
+    # Every figure's image is an embedded PNG (9: the dataset's 7 and the predictor's 2).
+    n_png = len([a for a in dom.images() if a.get("src", "").startswith("data:image/png;base64,")])
+    assert n_png == len(DATASET_FIGURES) + len(PREDICTOR_FIGURES) == 9
     shot = tmp_path / "report.png"
     _chromium(url, f"--screenshot={shot}", "--window-size=1200,3000")
     assert shot.is_file()
