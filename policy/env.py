@@ -19,7 +19,6 @@ terminal (the fall is over: no bootstrap). Envs are stepped in a Python loop, sp
 from __future__ import annotations
 
 import copy
-import json
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 
@@ -34,10 +33,9 @@ from falldata.controllers import (
 )
 from falldata.damage import DamageLayout
 from falldata.errors import FalldataError
-from falldata.factors.dynamics_mismatch import apply_dynamics_mismatch
-from falldata.factors.foot_trip import apply_trip_geometry
 from falldata.features import PHYSICS_STATE_SPEC
 from falldata.nominal import ACTION_CLIP, CONTROL_DT_S
+from falldata.replay import apply_model_edits
 from falldata.robot import ROOT_BODY, SUBSTEPS, RobotModel
 from policy.config import EnvConfig
 from policy.init_sets import InitPool
@@ -69,18 +67,6 @@ def action_bounds(robot: RobotModel, default_q: np.ndarray, action_scale: float)
     low = np.maximum((robot.joint_range[:, 0] - default_q) / action_scale, -ACTION_CLIP)
     high = np.minimum((robot.joint_range[:, 1] - default_q) / action_scale, ACTION_CLIP)
     return low, high
-
-
-def apply_factor_edits(robot: RobotModel, model: mujoco.MjModel, factors_json: str, time_s: float) -> None:
-    """falldata.replay.episode_model's edits, in place (the model's pristine fields restored before)."""
-    for factor in json.loads(factors_json):
-        onset = factor.get("onset_s")
-        if onset is None or onset > time_s + 1e-9:
-            continue
-        if factor["name"] == "foot_trip" and factor.get("realized"):
-            apply_trip_geometry(robot, model, factor["realized"]["geometry"])
-        elif factor["name"] == "dynamics_mismatch":
-            apply_dynamics_mismatch(robot, model, factor["params"])
 
 
 class FallEnv:
@@ -156,12 +142,14 @@ class FallEnv:
         for f, value in self._pristine.items():
             getattr(model, f)[...] = value
         if self.pool.factors_json[index] != "[]":
-            apply_factor_edits(self.robot, model, self.pool.factors_json[index], float(self.pool.time_s[index]))
+            # The recorded episode's model edits (trip geometry, dynamics mismatch, slip friction);
+            # the domain randomisation below then sets the friction of every geom.
+            apply_model_edits(self.robot, model, self.pool.factors_json[index], float(self.pool.time_s[index]))
         r = sample_randomization(rng, self.config.randomization, self.num_actions)
         apply_randomization(model, r, self.root_body, self.joint_ids)
         self.randomizations[k] = r
         # Gains only: the target (ctrl) is the action's, written at every step. The state's
-        # dynamics mismatch multiplies them too (apply_factor_edits' scaling is overwritten here).
+        # dynamics mismatch multiplies them too (apply_model_edits' scaling is overwritten here).
         scale = self.pool.gain_scale(index)
         apply_pd_gains(model, self.ids, PdCommand(self.default_q, self.kp * r.kp_scale * scale.stiffness,
                                                   self.kd * r.kd_scale * scale.damping))
