@@ -100,10 +100,6 @@ class FallConfirmer:
     def is_open(self) -> bool:
         return self.pending is not None
 
-    @property
-    def decided_fall(self) -> bool:
-        return self.fall is not None
-
     def open(self, sim_step: int, sim_dt_s: float, body: str, geom: str | None) -> None:
         self._last_down = None
         self.pending = ContactEvent(time_s=sim_step * sim_dt_s, sim_step=sim_step, body=body, geom=geom)

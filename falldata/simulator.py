@@ -365,14 +365,18 @@ class _Env:
         rows = self.nonfoot_rows[d.sensordata[self.nonfoot_found_adr] > 0]
         forces = np.linalg.norm(d.sensordata[robot.body_contact_adr[rows, 1:4]], axis=1)
         row = int(rows[int(np.argmax(forces))])
-        body_id = int(robot.body_ids[row])
-        geom = None
-        for g1, g2 in zip(d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]):
-            for mine, other in ((int(g1), int(g2)), (int(g2), int(g1))):
-                if geom is None and self._model.geom_bodyid[mine] == body_id and self._model.geom_bodyid[other] == 0:
-                    geom = robot.geom_names[mine] or f"geom_{mine}"
+        geom = self._ground_geom_of(int(robot.body_ids[row]))
         self.falls.open(self.sim_step, SIM_DT_S, robot.body_names[row], geom)
         self._watch_contact = False
+
+    def _ground_geom_of(self, body_id: int) -> str | None:
+        """Name of the first geom of `body_id` in contact with a world geom now (None if none)."""
+        d, bodyid = self.data, self._model.geom_bodyid
+        for g1, g2 in zip(d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]):
+            for mine, other in ((int(g1), int(g2)), (int(g2), int(g1))):
+                if bodyid[mine] == body_id and bodyid[other] == 0:
+                    return self.robot.geom_names[mine] or f"geom_{mine}"
+        return None
 
     def _update_fall(self) -> None:
         """Feed the open confirmation window with this control step's end state."""
