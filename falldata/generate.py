@@ -25,7 +25,7 @@ from falldata.dataset.storage import Storage
 from falldata.dataset.writer import write_shard
 from falldata.errors import FalldataError
 from falldata.executors import InlineExecutor, ProcessExecutor, RayExecutor, WorkerSetup, shard_episode_ids
-from falldata.factors.cooccurrence import load_table
+from falldata.factors.cooccurrence import load_table, read_settings_file
 from falldata.features import frame_features
 from falldata.nominal import NominalPolicy
 from falldata.robot import build_robot
@@ -125,18 +125,7 @@ def load_factor_settings(source: Path | dict | None) -> dict:
 
     if source is None:
         return {}
-    if isinstance(source, dict):
-        raw = source
-    else:
-        path = Path(source)
-        if not path.is_file():
-            raise FalldataError(f"factor settings file not found: {path}")
-        try:
-            text = path.read_text()
-            raw = json.loads(text) if path.suffix == ".json" else __import__("tomllib").loads(text)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise FalldataError(f"factor settings {path} is not valid {'JSON' if path.suffix == '.json' else 'TOML'}: "
-                                f"{str(exc).splitlines()[0]}") from None
+    raw = source if isinstance(source, dict) else read_settings_file(Path(source), "factor settings")
     if not isinstance(raw, dict) or not all(isinstance(v, dict) for v in raw.values()):
         raise FalldataError("factor settings must be a table per factor, e.g. [sensor_noise] scale_range = [20, 50]")
     for name, overrides in raw.items():

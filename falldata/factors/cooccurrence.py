@@ -81,12 +81,15 @@ def load_table(path: Path | None = None) -> CooccurrenceTable:
     if path is None:
         text = resources.files("falldata").joinpath("factor_weights.toml").read_text()
         return _parse(tomllib.loads(text), "default")
-    path = Path(path)
+    return _parse(read_settings_file(Path(path), "factor weights"), str(path))
+
+
+def read_settings_file(path: Path, what: str) -> dict:
+    """A TOML file, or JSON when it ends in .json; one-line FalldataError naming `what` otherwise."""
     if not path.is_file():
-        raise FalldataError(f"factor weights file not found: {path}")
+        raise FalldataError(f"{what} file not found: {path}")
     try:
         text = path.read_text()
-        raw = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+        return json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise FalldataError(f"factor weights {path}: cannot parse ({exc})") from None
-    return _parse(raw, str(path))
+        raise FalldataError(f"{what} {path}: cannot parse ({exc})") from None
