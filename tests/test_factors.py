@@ -850,3 +850,23 @@ def test_tables_that_cannot_draw_their_count_raise(tmp_path):
     table = load_table_from(_table_dict(count_weights={"3": 1.0}))
     with pytest.raises(FalldataError):
         table.draw(np.random.default_rng(0), 1)
+
+
+def test_factor_settings_override_ranges_and_refuse_unknown_fields(tmp_path):
+    from falldata.factors import factor_settings, make_factor
+    from falldata.generate import load_factor_settings
+
+    path = tmp_path / "settings.toml"
+    path.write_text("[sensor_noise]\nscale_range = [20, 40]\n[foot_slip]\nwindow_s = [0.3, 0.3]\n")
+    settings = load_factor_settings(path)
+    config = GenerateConfig(factor_settings=settings)
+    rng = np.random.default_rng(0)
+    scales = [make_factor("sensor_noise", config).sample(rng)["scale"] for _ in range(200)]
+    assert 20.0 <= min(scales) and max(scales) <= 40.0 and max(scales) > 35.0
+    assert make_factor("foot_slip", config).sample(rng)["window_s"] == 0.3
+    assert factor_settings("foot_slip", {}).window_s == (0.2, 0.5)                    # defaults untouched
+    assert GenerateConfig(factor_settings=settings).config_hash() != GenerateConfig().config_hash()
+    with pytest.raises(FalldataError, match="no setting 'scale_rang'"):
+        load_factor_settings({"sensor_noise": {"scale_rang": [1, 2]}})
+    with pytest.raises(FalldataError, match="unknown factor"):
+        load_factor_settings({"gravity": {}})
