@@ -19,15 +19,15 @@ import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
+
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from falldata.config import GenerateConfig  # noqa: E402
-from falldata.episode import sample_episode  # noqa: E402
-from falldata.factors import FACTOR_NAMES  # noqa: E402
-from falldata.factors.cooccurrence import load_table  # noqa: E402
+from falldata.sim.config import GenerateConfig  # noqa: E402
+from falldata.sim.episode import sample_episode  # noqa: E402
+from falldata.sim.factors import FACTOR_NAMES  # noqa: E402
+from falldata.sim.factors.cooccurrence import load_table  # noqa: E402
 
 OUTCOMES = ("fall", "recovered_contact", "recovered", "invalid")
 
@@ -60,9 +60,9 @@ def _specs(config: GenerateConfig, command_ranges, group: str, first: int, count
 
 def _run(args):
     group, first, count, seed, policy, settings = args
-    from falldata.nominal import NominalPolicy
-    from falldata.robot import build_robot
-    from falldata.simulator import FallSimulator
+    from falldata.contracts.walking import NominalPolicy
+    from falldata.sim.robot import build_robot
+    from falldata.sim.simulator import FallSimulator
 
     pol = NominalPolicy(policy)
     robot = build_robot(pol.contract)

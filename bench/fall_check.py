@@ -19,7 +19,7 @@ import polars as pl
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from falldata.dataset.reader import open_dataset  # noqa: E402
-from falldata.report import factor_names, recovered_contact_heights, window_end_heights  # noqa: E402
+from falldata.view.report import factor_names, recovered_contact_heights, window_end_heights  # noqa: E402
 
 
 def main(root: str) -> int:

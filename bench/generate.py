@@ -40,15 +40,14 @@ import mujoco
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from falldata.config import GenerateConfig  # noqa: E402
-from falldata.episode import sample_episode  # noqa: E402
-from falldata.factors.cooccurrence import load_table  # noqa: E402
-from falldata.factors.dynamics_mismatch import apply_dynamics_mismatch  # noqa: E402
-from falldata.factors.foot_trip import apply_trip_geometry  # noqa: E402
-from falldata.features import PHYSICS_STATE_SPEC  # noqa: E402
-from falldata.nominal import CONTROL_DT_S, NominalPolicy  # noqa: E402
-from falldata.robot import SUBSTEPS, build_robot  # noqa: E402
-from falldata.simulator import MUTABLE_MODEL_FIELDS, FallSimulator  # noqa: E402
+from falldata.sim.config import GenerateConfig  # noqa: E402
+from falldata.sim.episode import sample_episode  # noqa: E402
+from falldata.sim.factors.cooccurrence import load_table  # noqa: E402
+from falldata.sim.restore import apply_model_edits, model_edits  # noqa: E402
+from falldata.sim.columns import PHYSICS_STATE_SPEC  # noqa: E402
+from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy  # noqa: E402
+from falldata.sim.robot import SUBSTEPS, build_robot  # noqa: E402
+from falldata.sim.simulator import MUTABLE_MODEL_FIELDS, FallSimulator  # noqa: E402
 
 PAPER_TRAJECTORIES = 81_920
 TARGET_RATIO = 0.8
@@ -84,22 +83,16 @@ def bare_replay(robot, results) -> tuple[int, float, float]:
     step = mujoco.mj_step
     n, wall, cpu = 0, 0.0, 0.0
     for res in results:
-        for name, value in pristine.items():
-            getattr(model, name)[:] = value
-        params = {d.name: d.params for d in res.spec.factors}
-        changes = []          # (onset step, apply) for the factors that edit the model
-        onset = res.factor_onsets_s.get("dynamics_mismatch")
-        if onset is not None:
-            changes.append((onset, lambda: apply_dynamics_mismatch(robot, model, params["dynamics_mismatch"])))
-        onset = res.factor_onsets_s.get("foot_trip")
-        if onset is not None and "foot_trip" in res.realized:
-            geometry = res.realized["foot_trip"]["geometry"]
-            changes.append((onset, lambda g=geometry: apply_trip_geometry(robot, model, g)))
-        changes = [(int(round(t / CONTROL_DT_S)), apply) for t, apply in changes]
+        factors_json = json.dumps(res.factor_records())
+        in_force = None                 # names of the model edits in force at the previous step
         for k, state in enumerate(res.frames["physics_state"]):
-            for at, apply in changes:
-                if at == k:
-                    apply()
+            time_s = k * CONTROL_DT_S
+            edits = [f["name"] for f in model_edits(factors_json, time_s)]
+            if edits != in_force:       # the episode's model edits, as falldata.sim.restore rebuilds them
+                for name, value in pristine.items():
+                    getattr(model, name)[:] = value
+                apply_model_edits(robot, model, factors_json, time_s)
+                in_force = edits
             mujoco.mj_setState(model, data, state, PHYSICS_STATE_SPEC)
             w0, c0 = time.perf_counter(), time.process_time()
             for _ in range(SUBSTEPS):

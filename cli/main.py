@@ -64,11 +64,11 @@ def generate(
     policy: str = typer.Option("ppo", "--policy", help="Nominal policy: ppo, fastsac, or PATH.onnx (see README contract)."),
     robot_xml: Optional[Path] = typer.Option(None, "--robot-xml", help="MJCF with the G1 joint names (default: Menagerie G1)."),
     factor_weights: Optional[Path] = typer.Option(
-        None, "--factor-weights", help="TOML/JSON co-occurrence table (default: falldata/factor_weights.toml)."),
+        None, "--factor-weights", help="TOML/JSON co-occurrence table (default: falldata/sim/factor_weights.toml)."),
     factor_settings: Optional[Path] = typer.Option(
         None, "--factor-settings",
         help="TOML/JSON overrides of factor settings, e.g. [sensor_noise] scale_range = [20, 50] "
-             "(fields: see each factor's config in falldata/factors/; part of the config hash)."),
+             "(fields: see each factor's config in falldata/sim/factors/; part of the config hash)."),
     shard_size: int = typer.Option(16, "--shard-size", help="Episodes per Parquet shard."),
     post_impact_s: float = typer.Option(
         1.0, "--post-impact-s",
@@ -97,7 +97,7 @@ def generate(
 
     Without --episodes or --falls, 32 episodes are generated.
     """
-    from falldata.config import EpisodeConfig
+    from falldata.sim.config import EpisodeConfig
     from falldata.generate import generate_dataset
 
     if episodes is None and falls is None:
@@ -122,7 +122,7 @@ def generate(
 def _export_first(dataset_dir: Path, count: int, falls_first: bool = False) -> list[Path]:
     """Export the first `count` episodes (falling ones first if `falls_first`) to DATASET/mcap/."""
     from falldata.dataset.reader import open_dataset
-    from falldata.mcap_export import export_episodes_mcap
+    from falldata.mcap.export import export_episodes_mcap
 
     episodes = _run(open_dataset, dataset_dir).episodes()
     if falls_first:
@@ -140,7 +140,7 @@ def export_mcap(
     out: Optional[Path] = typer.Option(None, "--out", help="Output .mcap (default: DATASET/mcap/episode_ID.mcap)."),
 ) -> None:
     """Export one episode as MCAP (Foxglove FrameTransforms + joint states, contacts, events)."""
-    from falldata.mcap_export import export_episode_mcap
+    from falldata.mcap.export import export_episode_mcap
 
     out = out or dataset / "mcap" / f"episode_{episode:06d}.mcap"
     path = _run(export_episode_mcap, dataset, episode, out)
@@ -250,7 +250,7 @@ def view(
     spawn: bool = typer.Option(True, "--spawn/--no-spawn", help="Spawn a Rerun viewer when neither --save nor --connect."),
 ) -> None:
     """Watch an episode in Rerun: G1 meshes over sim time, scene, pelvis, contacts, torques, events, labels."""
-    from falldata.viewer import view_episode
+    from falldata.view.viewer import view_episode
 
     info = _run(view_episode, source, episode, save, connect, predictor, labels, spawn)
     timings = ", ".join(f"{k} {v:.2f} s" for k, v in info["timings_s"].items() if isinstance(v, (int, float)))
@@ -265,7 +265,7 @@ def report(
     out: Path = typer.Option(Path("report.html"), "--out", help="Self-contained HTML file to write."),
 ) -> None:
     """One self-contained HTML report: counts, fall rate per factor, impact times/bodies, fall directions."""
-    from falldata.report import build_report
+    from falldata.view.report import build_report
 
     path = _run(build_report, dataset, out, predictor)
     typer.echo(f"wrote {path}")
@@ -284,7 +284,7 @@ def sample_init_cmd(
     seed: int = typer.Option(0, "--seed", help="Stage 1 sampler seed."),
 ) -> None:
     """Initial states for protective episodes, restored and filtered for penetration and self-collision."""
-    from falldata.init_states import sample_init
+    from falldata.protect.init_states import sample_init
 
     manifest = _run(sample_init, dataset, out, predictor, stage, threshold, max_per_episode, states, seed,
                     progress=sys.stderr.isatty())
@@ -309,7 +309,7 @@ def eval_damage_cmd(
     controllers, each is also compared with the first on the same states (paired mean
     difference, 95% bootstrap interval). Every trial is kept in OUT/trials.parquet.
     """
-    from falldata.eval_damage import eval_damage
+    from falldata.protect.eval_damage import eval_damage
 
     if limit is not None and limit < 1:
         _fail("--limit must be positive")
@@ -330,7 +330,7 @@ def simulate(
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
 ) -> None:
     """Closed loop: nominal walking, streaming predictor every 50 Hz step, protective controller on detection."""
-    from falldata.closed_loop import simulate_protect
+    from falldata.protect.closed_loop import simulate_protect
 
     if episodes < 1:
         _fail("--episodes must be positive")
@@ -382,12 +382,12 @@ def demo(
 ) -> None:
     """The whole pipeline on small defaults: generate, label, train + evaluate the predictor, report,
     initial states, damage baselines, MCAP export, closed-loop protection (damping as the protector)."""
-    from falldata.closed_loop import simulate_protect
-    from falldata.eval_damage import eval_damage
+    from falldata.protect.closed_loop import simulate_protect
+    from falldata.protect.eval_damage import eval_damage
     from falldata.generate import generate_dataset
-    from falldata.init_states import sample_init
+    from falldata.protect.init_states import sample_init
     from falldata.labels import label_dataset
-    from falldata.report import build_report
+    from falldata.view.report import build_report
     from predictor.evaluate import eval_predictor
     from predictor.train import train_predictor
 

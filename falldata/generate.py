@@ -18,17 +18,17 @@ from pathlib import Path
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
-from falldata.config import EpisodeConfig, GenerateConfig
+from falldata.sim.config import EpisodeConfig, GenerateConfig
 from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH, STATS_PATH, TASKS_PATH, shard_files
 from falldata.dataset.manifest import aggregate_stats, falldata_json, info_json, tasks_parquet, totals
 from falldata.dataset.storage import Storage
 from falldata.dataset.writer import write_shard
 from falldata.errors import FalldataError
-from falldata.executors import InlineExecutor, ProcessExecutor, RayExecutor, WorkerSetup, shard_episode_ids
-from falldata.factors.cooccurrence import load_table, read_settings_file
-from falldata.features import frame_features
-from falldata.nominal import NominalPolicy
-from falldata.robot import build_robot
+from falldata.sim.executors import InlineExecutor, ProcessExecutor, RayExecutor, WorkerSetup, shard_episode_ids
+from falldata.sim.factors.cooccurrence import load_table, read_settings_file
+from falldata.sim.columns import frame_features
+from falldata.contracts.walking import NominalPolicy
+from falldata.sim.robot import build_robot
 
 EXECUTORS = ("process", "ray")
 
@@ -121,7 +121,7 @@ class _Progress:
 
 def load_factor_settings(source: Path | dict | None) -> dict:
     """Factor settings overrides from a TOML/JSON file (or a dict), checked against each factor's config."""
-    from falldata.factors import factor_settings
+    from falldata.sim.factors import factor_settings
 
     if source is None:
         return {}

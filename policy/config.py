@@ -104,7 +104,7 @@ class EnvConfig:
     leg_waist_kd_nms_per_rad: float | None = 10.0
     #: Share of episodes whose initial observation history is the init state's stored
     #: frames (real pre-switch frames for dataset states); the rest fill the history with
-    #: the switch frame, as falldata.controllers.OnnxController does at deployment.
+    #: the switch frame, as falldata.protect.controllers.OnnxController does at deployment.
     stored_history_prob: float = 0.5
     threads: int = 2                                # worker threads stepping env chunks (mj_step drops the GIL)
     seed: int = 0

@@ -5,12 +5,12 @@ action (29) becomes joint position targets target = q_default + action_scale * a
 bounded so that every target lies inside the joint's position range (the same bound is
 inside the exported ONNX graph, see policy/export.py), and the target then bounded by the
 joint velocity limits too, to [q - v_max * 0.02 s, q + v_max * 0.02 s] within the range
-(falldata.controllers.bound_targets: state-dependent, so outside the graph; OnnxController
+(falldata.protect.controllers.bound_targets: state-dependent, so outside the graph; OnnxController
 applies the same bound when deployed). Then 4 sim steps of 5 ms with the robot's torque PD
 (200 Hz): the nominal gains, except damping mode's kd = 10 on the legs and waist
 (EnvConfig.leg_waist_kd_nms_per_rad; the exported ONNX carries the gains), times the
 domain randomisation's scales and, for a state of an episode with dynamics mismatch, that
-mismatch's stiffness/damping scales (as falldata.controllers.rollout_protective_episode does).
+mismatch's stiffness/damping scales (as falldata.protect.controllers.rollout_protective_episode does).
 Episodes are the paper's fixed 40 control steps from an init state; the episode end is
 terminal (the fall is over: no bootstrap). Envs are stepped in a Python loop, split over
 `threads` worker threads (mj_step releases the GIL).
@@ -27,16 +27,15 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from falldata.controllers import (
-    PROTECTIVE_ACTION_DIM, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, PdCommand, actuator_ids, apply_pd_gains,
-    bound_targets, default_joint_pos, joint_velocity_limits, nominal_gains,
-)
-from falldata.damage import DamageLayout
+from falldata.contracts.protective import PROTECTIVE_ACTION_DIM, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY
+from falldata.sim.pd import PdCommand, actuator_ids, apply_pd_gains, nominal_gains
+from falldata.protect.controllers import bound_targets, default_joint_pos, joint_velocity_limits
+from falldata.damage.metrics import DamageLayout
 from falldata.errors import FalldataError
-from falldata.features import PHYSICS_STATE_SPEC
-from falldata.nominal import ACTION_CLIP, CONTROL_DT_S
-from falldata.replay import apply_model_edits
-from falldata.robot import ROOT_BODY, SUBSTEPS, RobotModel
+from falldata.sim.columns import PHYSICS_STATE_SPEC
+from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S
+from falldata.sim.restore import apply_model_edits
+from falldata.sim.robot import ROOT_BODY, SUBSTEPS, RobotModel
 from policy.config import EnvConfig
 from policy.init_sets import InitPool
 from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, noisy_frame

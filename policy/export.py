@@ -1,10 +1,10 @@
-"""ONNX export of the actor under falldata.controllers' protective contract.
+"""ONNX export of the actor under falldata.protect.controllers' protective contract.
 
 Graph: obs [B, 475] -> the actor's empirical normaliser -> MLP -> mean action ->
 clamp to the bounds that keep q_default + action_scale * a inside every joint's range
 (what the env applies; OnnxController's own +-100 clip is then a no-op). The velocity
 bound (target within v_max * 0.02 s of q) depends on the state, so it is not in the graph:
-the env and OnnxController both apply falldata.controllers.bound_targets. Metadata (JSON):
+the env and OnnxController both apply falldata.protect.controllers.bound_targets. Metadata (JSON):
 default_joint_pos, action_scale, kp, kd (the nominal gains the env trains with) and
 `training` (provenance), read by OnnxController.
 """
@@ -20,7 +20,7 @@ import onnx
 import torch
 from torch import nn
 
-from falldata.controllers import PROTECTIVE_OBS_DIM
+from falldata.contracts.protective import PROTECTIVE_OBS_DIM
 
 
 class BoundedActor(nn.Module):

@@ -19,20 +19,21 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from falldata.controllers import NO_GAIN_SCALE, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, GainScale
-from falldata.damage import adjacent_bodies
+from falldata.sim.pd import NO_GAIN_SCALE, GainScale
+from falldata.contracts.protective import PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY
+from falldata.damage.metrics import adjacent_bodies
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
 from falldata.errors import FalldataError
-from falldata.init_states import (
+from falldata.protect.init_states import (
     StageOneConfig, ValidityConfig, open_init_states, rejection_reason, stage_one_candidates, state_gain_scales,
 )
-from falldata.replay import restore_step
-from falldata.robot import RobotModel
+from falldata.sim.restore import restore_step
+from falldata.sim.robot import RobotModel
 
 
 @dataclass(frozen=True, eq=False)
 class InitPool:
-    physics_state: np.ndarray      # [N, S] float64 (falldata.features.PHYSICS_STATE_SPEC)
+    physics_state: np.ndarray      # [N, S] float64 (falldata.sim.columns.PHYSICS_STATE_SPEC)
     actor_history: np.ndarray      # [N, 5, 95] stored observation frames, oldest first
     factors_json: list[str]        # model edits of the recorded episode ("[]": none)
     time_s: np.ndarray             # [N] recording time (which factor edits apply)

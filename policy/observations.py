@@ -1,6 +1,6 @@
 """Actor and critic observations.
 
-Actor ("policy" group): the falldata.controllers protective contract, exactly:
+Actor ("policy" group): the falldata.protect.controllers protective contract, exactly:
 per frame roll/pitch (2), base angular velocity (3, pelvis frame), projected gravity (3),
 q - q_default (29), dq (29), previous action (29) = 95; 5 frames oldest first = 475.
 Training adds the paper's observation noise to the measured terms (not to the action).
@@ -14,22 +14,15 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from falldata.controllers import PROTECTIVE_FRAME_DIM, PROTECTIVE_FRAME_TERMS, PROTECTIVE_HISTORY
-from falldata.simulator import projected_gravity, roll_pitch
+from falldata.contracts.protective import FRAME_SLICES, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, protective_frame
 from policy.config import NoiseConfig
 
-FRAME_SLICES: dict[str, slice] = {}
-_start = 0
-for _name, _size in PROTECTIVE_FRAME_TERMS:
-    FRAME_SLICES[_name] = slice(_start, _start + _size)
-    _start += _size
 CRITIC_EXTRA_TERMS = (("root_pos", 3), ("root_lin_vel", 3), ("com_pos", 3), ("progress", 1))
 CRITIC_DIM = PROTECTIVE_FRAME_DIM * PROTECTIVE_HISTORY + sum(s for _, s in CRITIC_EXTRA_TERMS)
 
 
-def frame(quat: np.ndarray, ang_vel: np.ndarray, q_rel: np.ndarray, dq: np.ndarray, action: np.ndarray) -> np.ndarray:
-    """One contract frame from (possibly noisy) measurements."""
-    return np.concatenate([roll_pitch(quat), ang_vel, projected_gravity(quat), q_rel, dq, action])
+#: One contract frame from (possibly noisy) measurements (the deployed controller's own builder).
+frame = protective_frame
 
 
 def clean_frame(data: mujoco.MjData, qpos_adr, dof_adr, default_q, action) -> np.ndarray:

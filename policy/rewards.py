@@ -5,7 +5,7 @@ plus one term of falldata's own, r_peak_contact (the unweighted largest part for
 config.RewardWeights.peak_contact for why).
 Every term returns a penalty >= 0 per env; the (negative) weights are
 config.RewardWeights. Impact terms are measured after every 5 ms sim step from
-falldata.damage's per-step quantities and the control step keeps the largest of its 4
+falldata.damage.metrics's per-step quantities and the control step keeps the largest of its 4
 substeps (the damage metrics are peaks too); regulation terms are evaluated once per 50 Hz
 control step.
 """
@@ -18,7 +18,7 @@ from typing import Callable
 import mujoco
 import numpy as np
 
-from falldata.damage import (
+from falldata.damage.metrics import (
     CONTACT_FORCE_EPS_N, DamageLayout, contact_forces, joint_load_torques_nm, joint_reaction_forces_n,
 )
 from policy.config import RewardConfig, RewardWeights
@@ -62,7 +62,7 @@ def part_contact_forces(model: mujoco.MjModel, data: mujoco.MjData, spec: Reward
     """[P] |vector sum of contact forces| per part and [P] in-contact flags.
 
     Counts ground contacts and contacts between non-adjacent robot links (each side gets
-    its force); contacts between adjacent links are filtered as in falldata.damage.
+    its force); contacts between adjacent links are filtered as in falldata.damage.metrics.
     """
     contacts = contact_forces(model, data)
     n_parts = len(spec.parts.names)

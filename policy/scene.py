@@ -18,8 +18,8 @@ import mujoco
 
 from falldata.assets import default_scene_xml, g1_dir
 from falldata.errors import FalldataError
-from falldata.nominal import NominalPolicy
-from falldata.robot import RobotModel, build_robot
+from falldata.contracts.walking import NominalPolicy
+from falldata.sim.robot import RobotModel, build_robot
 
 FLOOR_GEOM = "floor"
 COLLISION_GROUPS = (3, 4)      # capsule model: collision geoms (4: foot boxes)
@@ -52,5 +52,5 @@ def stage_scene_xml(stage: int, work_dir: Path | None = None) -> Path:
 
 
 def stage_robot(stage: int, work_dir: Path | None = None, xml: Path | None = None) -> RobotModel:
-    """The instrumented robot (falldata.robot.build_robot) of a stage, PD gains of holosoma's ppo."""
+    """The instrumented robot (falldata.sim.robot.build_robot) of a stage, PD gains of holosoma's ppo."""
     return build_robot(NominalPolicy("ppo").contract, xml or stage_scene_xml(stage, work_dir))

@@ -1,7 +1,7 @@
 """Shared fixtures: the real nominal policy and instrumented G1 model, built once per session.
 
 Nothing here is mocked: every test runs MuJoCo on the compiled Menagerie G1 with the
-policy's PD actuators, sensors and trip slots (falldata.robot.build_robot).
+policy's PD actuators, sensors and trip slots (falldata.sim.robot.build_robot).
 """
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from falldata.factors.base import EnvContext
-from falldata.nominal import NominalPolicy
-from falldata.robot import RobotModel, build_robot
-from falldata.simulator import reset_pose
+from falldata.sim.factors.base import EnvContext
+from falldata.contracts.walking import NominalPolicy
+from falldata.sim.robot import RobotModel, build_robot
+from falldata.sim.simulator import reset_pose
 
 
 @pytest.fixture(scope="session")

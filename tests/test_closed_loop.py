@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from falldata.closed_loop import simulate_protect
+from falldata.protect.closed_loop import simulate_protect
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 

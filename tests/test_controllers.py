@@ -9,20 +9,19 @@ import mujoco
 import numpy as np
 import pytest
 
-from falldata.controllers import (
-    BASELINES, DAMPING_KD_NMS_PER_RAD, DAMPING_KP_NM_PER_RAD, G1_JOINT_VELOCITY_LIMIT_RAD_S, PROTECTIVE_HISTORY,
-    PROTECTIVE_OBS_DIM, DampingController, DefaultPoseController, GainScale, NominalController, OnnxController,
-    PdCommand, actuator_ids, apply_pd_command, bound_targets, default_joint_pos, default_pose, joint_velocity_limits,
-    make_baseline, nominal_gains, rollout_protective_episode,
+from falldata.protect.controllers import (
+    BASELINES, DAMPING_KD_NMS_PER_RAD, DAMPING_KP_NM_PER_RAD, G1_JOINT_VELOCITY_LIMIT_RAD_S, DampingController, DefaultPoseController, NominalController, OnnxController, bound_targets, default_joint_pos, default_pose, joint_velocity_limits, make_baseline, rollout_protective_episode,
 )
-from falldata.damage import DamageAccumulator, DamageLayout, format_table, summarise
+from falldata.contracts.protective import PROTECTIVE_HISTORY, PROTECTIVE_OBS_DIM
+from falldata.sim.pd import GainScale, PdCommand, actuator_ids, apply_pd_command, nominal_gains
+from falldata.damage.metrics import DamageAccumulator, DamageLayout, format_table, summarise
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
-from falldata.features import PHYSICS_STATE_SPEC
+from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.generate import generate_dataset
-from falldata.nominal import CONTROL_DT_S, NominalPolicy
-from falldata.robot import SUBSTEPS, build_robot
-from falldata.simulator import reset_pose
+from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy
+from falldata.sim.robot import SUBSTEPS, build_robot
+from falldata.sim.simulator import reset_pose
 
 SWITCH_BEFORE_IMPACT_S = 0.3
 
@@ -378,7 +377,7 @@ def test_unknown_baseline_is_refused(g1_policy):
 
 def test_a_diverging_protective_episode_is_flagged_not_averaged(g1):
     """A controller with absurd gains makes MuJoCo warn of a bad qacc: the trial says so."""
-    from falldata.controllers import PdCommand
+    from falldata.sim.pd import PdCommand
 
     class Absurd:
         name = "absurd"

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from falldata.damage import (
+from falldata.damage.metrics import (
     DamageAccumulator, DamageLayout, adjacent_bodies, contact_forces, format_table, paired_difference, summarise,
 )
 from falldata.errors import FalldataError

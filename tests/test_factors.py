@@ -14,22 +14,22 @@ import mujoco
 import numpy as np
 import pytest
 
-from falldata.config import EpisodeConfig, GenerateConfig
-from falldata.episode import EpisodeSpec, FactorDraw, sample_episode
+from falldata.sim.config import EpisodeConfig, GenerateConfig
+from falldata.sim.episode import EpisodeSpec, FactorDraw, sample_episode
 from falldata.errors import FalldataError
-from falldata.factors import FACTOR_NAMES, FACTORS, Proprioception
-from falldata.factors.base import heading_rotation
-from falldata.factors.cooccurrence import load_table
-from falldata.factors.dynamics_mismatch import DynamicsMismatch
-from falldata.factors.external_force import ExternalForce
-from falldata.factors.foot_slip import FootSlip, stance_foot
-from falldata.factors.foot_trip import FootTrip, apply_trip_geometry
-from falldata.factors.sensor_noise import SensorNoise
-from falldata.factors.system_delay import SystemDelay
-from falldata.features import PHYSICS_STATE_SPEC
-from falldata.nominal import CONTROL_DT_S
-from falldata.robot import HFIELD_HALF_SIZE_M, SIM_DT_S, SUBSTEPS
-from falldata.simulator import MUTABLE_MODEL_FIELDS, FallSimulator
+from falldata.sim.factors import FACTOR_NAMES, FACTORS, Proprioception
+from falldata.sim.factors.base import heading_rotation
+from falldata.sim.factors.cooccurrence import load_table
+from falldata.sim.factors.dynamics_mismatch import DynamicsMismatch
+from falldata.sim.factors.external_force import ExternalForce
+from falldata.sim.factors.foot_slip import FootSlip, stance_foot
+from falldata.sim.factors.foot_trip import FootTrip, apply_trip_geometry
+from falldata.sim.factors.sensor_noise import SensorNoise
+from falldata.sim.factors.system_delay import SystemDelay
+from falldata.sim.columns import PHYSICS_STATE_SPEC
+from falldata.contracts.walking import CONTROL_DT_S
+from falldata.sim.robot import HFIELD_HALF_SIZE_M, SIM_DT_S, SUBSTEPS
+from falldata.sim.simulator import MUTABLE_MODEL_FIELDS, FallSimulator
 
 G = 9.81
 
@@ -203,7 +203,7 @@ def test_foot_slip_slides_the_foot_while_friction_is_low_then_restores_it(robot,
 
 def test_foot_slip_friction_is_part_of_the_restored_model(robot):
     """A state inside the slip window replays on the slippery model, one after it on the pristine one."""
-    from falldata.replay import episode_model
+    from falldata.sim.restore import episode_model
 
     factors = json.dumps([{"name": "foot_slip", "params": {"window_s": 0.3}, "onset_s": 2.0,
                            "realized": {"foot_geoms": [int(g) for g in np.flatnonzero(
@@ -433,7 +433,7 @@ def test_foot_trip_enforces_a_minimum_walking_speed():
     fast = np.array([-0.6, 0.2, -0.5])
     np.testing.assert_array_equal(trip.adjust_command({}, fast), fast)
     # through sample_episode: every episode with a foot trip walks at >= 0.4 m/s
-    from falldata.factors.cooccurrence import CooccurrenceTable
+    from falldata.sim.factors.cooccurrence import CooccurrenceTable
     only_trip = CooccurrenceTable({1: 1.0}, {f: float(f == "foot_trip") for f in FACTOR_NAMES}, {})
     config = GenerateConfig(episode=EpisodeConfig(stand_probability=0.5))
     for index in range(40):
@@ -612,7 +612,7 @@ def _noise_params(scale, imu_ang_vel=0.0, imu_gravity=0.0, tilt_bias=0.0, tilt_a
 
 def test_sensor_noise_1x_is_the_shipped_policies_own_training_noise(policy):
     """holosoma's G1 policies were trained with joint pos 0.01 rad, joint vel 0.1 rad/s, no IMU noise."""
-    from falldata.nominal import NominalPolicy, _training_noise
+    from falldata.contracts.walking import NominalPolicy, _training_noise
 
     assert policy.contract.training_noise == HOLOSOMA_NOISE
     assert NominalPolicy("fastsac").contract.training_noise == HOLOSOMA_NOISE
@@ -625,7 +625,7 @@ def test_sensor_noise_1x_is_the_shipped_policies_own_training_noise(policy):
         _training_noise({"observation_noise": {"dof_pos": -1}}, "0" * 64, "p.onnx")
     # the generator's factor draws carry the 1x level they scale
     config = GenerateConfig(training_noise=HOLOSOMA_NOISE)
-    from falldata.factors import make_factor
+    from falldata.sim.factors import make_factor
     params = make_factor("sensor_noise", config).sample(np.random.default_rng(0))
     assert params["training_noise"] == HOLOSOMA_NOISE and 2.0 <= params["scale"] <= 10.0
 
@@ -685,7 +685,7 @@ def test_imu_tilt_bias_rotates_gravity_by_a_constant_angle(robot, default_q, hel
 
 def test_sensor_noise_reaches_the_policy_input_only_after_onset(robot, policy):
     """In the simulator: the observation the policy saw vs the recorded true state."""
-    from falldata.nominal import DOF_VEL_SCALE, OBS_SLICES
+    from falldata.contracts.walking import DOF_VEL_SCALE, OBS_SLICES
 
     scale = 8.0
     spec = EpisodeSpec(3, 0, np.array([[0.4, 0.0, 0.0]]), float("inf"), 0.0, 0.4,
@@ -781,7 +781,7 @@ def test_draw_follows_factor_weights_and_pair_affinity():
 
 
 def load_table_from(raw: dict):
-    from falldata.factors.cooccurrence import _parse
+    from falldata.sim.factors.cooccurrence import _parse
     return _parse(raw, "test")
 
 
@@ -853,7 +853,7 @@ def test_tables_that_cannot_draw_their_count_raise(tmp_path):
 
 
 def test_factor_settings_override_ranges_and_refuse_unknown_fields(tmp_path):
-    from falldata.factors import factor_settings, make_factor
+    from falldata.sim.factors import factor_settings, make_factor
     from falldata.generate import load_factor_settings
 
     path = tmp_path / "settings.toml"

@@ -1,4 +1,4 @@
-"""Fall confirmation (falldata.falls): a non-foot contact is a fall only if the robot is down
+"""Fall confirmation (falldata.sim.falls): a non-foot contact is a fall only if the robot is down
 1 s later. The state machine on its own, then constructed MuJoCo situations on the real G1:
 a shank graze that recovers, a kneel that becomes a fall, a trip onto the hands.
 """
@@ -11,8 +11,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from falldata.falls import FallConfirmConfig, FallConfirmer, pelvis_tilt_rad
-from falldata.robot import SIM_DT_S, SUBSTEPS
+from falldata.sim.falls import FallConfirmConfig, FallConfirmer, pelvis_tilt_rad
+from falldata.sim.robot import SIM_DT_S, SUBSTEPS
 
 CONTROL_DT_S = SIM_DT_S * SUBSTEPS
 
@@ -140,9 +140,9 @@ def _rollout(robot, default_q, pose=None, gain=1.0, seconds=2.5, obstacle=None):
 def test_a_shank_graze_that_recovers(robot, policy):
     """In the simulator, the walking policy standing: a box brushes the front of the left shank
     for 0.1 s at t = 1 s, then is gone. A recovered episode with one contact event."""
-    from falldata.config import EpisodeConfig, GenerateConfig
-    from falldata.episode import EpisodeSpec
-    from falldata.simulator import FallSimulator
+    from falldata.sim.config import EpisodeConfig, GenerateConfig
+    from falldata.sim.episode import EpisodeSpec
+    from falldata.sim.simulator import FallSimulator
 
     config = GenerateConfig(episode=EpisodeConfig(recovery_window_s=2.0))
     sim = FallSimulator(robot, policy, config, n_envs=1)

@@ -16,7 +16,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import pytest
 
-from falldata.config import EpisodeConfig
+from falldata.sim.config import EpisodeConfig
 
 from falldata.dataset.reader import open_dataset
 from falldata.dataset.validate import validate_dataset
@@ -161,9 +161,9 @@ def test_sigkill_leaves_readable_dataset_that_resumes(reference, tmp_path):
 def test_physics_state_is_float64_and_restores(reference):
     import mujoco
 
-    from falldata.features import PHYSICS_STATE_SPEC
-    from falldata.nominal import NominalPolicy
-    from falldata.robot import build_robot
+    from falldata.sim.columns import PHYSICS_STATE_SPEC
+    from falldata.contracts.walking import NominalPolicy
+    from falldata.sim.robot import build_robot
 
     robot = build_robot(NominalPolicy().contract)
     frames = open_dataset(reference).episode_frames(0, ["physics_state", "privileged.root_pos", "observation.state"])

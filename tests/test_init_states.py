@@ -10,20 +10,19 @@ import numpy as np
 import polars as pl
 import pytest
 
-from falldata.damage import adjacent_bodies
+from falldata.damage.metrics import adjacent_bodies
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
-from falldata.eval_damage import eval_damage
-from falldata.features import PHYSICS_STATE_SPEC
-from falldata.controllers import (
-    DefaultPoseController, GainScale, actuator_ids, nominal_gains, rollout_protective_episode,
-)
-from falldata.init_states import (
+from falldata.protect.eval_damage import eval_damage
+from falldata.sim.columns import PHYSICS_STATE_SPEC
+from falldata.protect.controllers import DefaultPoseController, rollout_protective_episode
+from falldata.sim.pd import GainScale, actuator_ids, nominal_gains
+from falldata.protect.init_states import (
     REJECT_PENETRATION, REJECT_SELF_COLLISION, Candidate, ValidityConfig, open_init_states, rejection_reason,
     sample_init, state_gain_scales, write_init_set,
 )
-from falldata.replay import episode_model, mismatch_gain_scale, restore_step
-from falldata.simulator import reset_pose
+from falldata.sim.restore import episode_model, mismatch_gain_scale, restore_step
+from falldata.sim.simulator import reset_pose
 
 
 def test_validity_filter_on_constructed_states(robot, policy):

@@ -1,4 +1,4 @@
-"""MCAP episode export (falldata.mcap_export): validity, content, and what Rerun's loader makes of it.
+"""MCAP episode export (falldata.mcap.export): validity, content, and what Rerun's loader makes of it.
 
 One small real dataset is generated per module (seed 3, shards of 2 episodes, until one
 episode fell) and every episode is exported once; the tests read those files.
@@ -18,7 +18,7 @@ import pytest
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
-from falldata.mcap_export import (
+from falldata.mcap.export import (
     METADATA_NAME, TOPIC_EVENTS, TOPIC_SCENE, TOPIC_TF, default_mcap_path, export_episode_mcap,
     export_episodes_mcap, heightfield_mesh, read_episode_mcap, trip_entity,
 )
@@ -98,9 +98,9 @@ def test_pelvis_pose_equals_recorded_root_pose(falling):
 
 def test_world_poses_equal_mujoco_kinematics(exported, falling):
     """Chained /tf transforms give every body's MuJoCo world pose (foot, hand, head...)."""
-    from falldata.features import PHYSICS_STATE_SPEC
-    from falldata.nominal import NominalPolicy
-    from falldata.robot import build_robot
+    from falldata.sim.columns import PHYSICS_STATE_SPEC
+    from falldata.contracts.walking import NominalPolicy
+    from falldata.sim.robot import build_robot
 
     manifest = exported["dataset"].manifest
     robot = build_robot(NominalPolicy(manifest["policy"]["name"]).contract, Path(manifest["robot"]["xml"]))
@@ -229,7 +229,7 @@ def test_trip_boxes_become_cubes():
 
 def test_heightfield_mesh_matches_mujoco_heightfield(robot):
     """Vertices of the triangle mesh lie on MuJoCo's heightfield surface (ray cast from above)."""
-    from falldata.factors.foot_trip import _smooth_bumps, apply_trip_geometry
+    from falldata.sim.factors.foot_trip import _smooth_bumps, apply_trip_geometry
 
     rng = np.random.default_rng(7)
     yaw = 0.7
@@ -278,7 +278,7 @@ def test_missing_episode_or_dataset_is_one_line_error(exported, tmp_path):
 
 
 def test_failed_write_leaves_no_file_and_keeps_the_old_one(exported, tmp_path, monkeypatch):
-    import falldata.mcap_export as mcap_export
+    import falldata.mcap.export as mcap_export
 
     out = tmp_path / "ep.mcap"
     out.write_bytes(b"previous")

@@ -2,7 +2,7 @@
 
 Reward terms on constructed situations (small MJCF scenes and hand-built samples), the
 env's reset / observation contract / domain randomisation on the capsule G1, the ONNX
-export under falldata.controllers' contract, and one PPO update.
+export under falldata.protect.controllers' contract, and one PPO update.
 """
 
 from __future__ import annotations
@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import torch
 
-from falldata.controllers import (
-    PROTECTIVE_OBS_DIM, GainScale, OnnxController, default_joint_pos, joint_velocity_limits, nominal_gains,
-)
-from falldata.damage import DamageLayout
-from falldata.features import PHYSICS_STATE_SPEC
+from falldata.contracts.protective import PROTECTIVE_OBS_DIM
+from falldata.sim.pd import GainScale, nominal_gains
+from falldata.protect.controllers import OnnxController, default_joint_pos, joint_velocity_limits
+from falldata.damage.metrics import DamageLayout
+from falldata.sim.columns import PHYSICS_STATE_SPEC
 from policy.config import EnvConfig, NoiseConfig, PPOConfig, RandomizationConfig, RewardConfig
 from policy.env import FallEnv, leg_and_waist_joints
 from policy.export import export_actor

@@ -21,7 +21,7 @@ from predictor.ablate import ROWS, T1_2T3, ablate_predictor
 from predictor.batching import IGNORE, chunks, targets
 from predictor.data import Sequences, load_sequences, split_episodes
 from predictor.evaluate import DEFAULT_SAFE_UNTIL, eval_predictor, predict
-from predictor.export import stream_onnx
+from falldata.contracts.predictor import stream_onnx
 from predictor.features import feature_spec
 from predictor.metrics import EpisodePrediction, compute_metrics
 from predictor.train import load_run, train_predictor

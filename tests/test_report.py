@@ -25,7 +25,7 @@ import pytest
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
-from falldata.report import DATASET_FIGURES, PREDICTOR_FIGURES, build_report, fall_directions
+from falldata.view.report import DATASET_FIGURES, PREDICTOR_FIGURES, build_report, fall_directions
 
 OPERATING_TILT_DEG = 6.0
 SWEEP_TILT_DEG = (2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 20.0, 40.0, 80.0)

@@ -16,16 +16,16 @@ import mujoco
 import numpy as np
 import pytest
 
-from falldata.config import EpisodeConfig, GenerateConfig
-from falldata.episode import EpisodeSpec, FactorDraw
-from falldata.factors import FACTORS
-from falldata.factors.foot_trip import apply_trip_geometry
-from falldata.damage import DamageLayout, contact_forces, ground_impulse_ns, link_ground_forces
-from falldata.falls import FallConfirmConfig
-from falldata.features import PHYSICS_STATE_SPEC
-from falldata.nominal import CONTROL_DT_S
-from falldata.robot import SIM_DT_S, SUBSTEPS
-from falldata.simulator import FallSimulator
+from falldata.sim.config import EpisodeConfig, GenerateConfig
+from falldata.sim.episode import EpisodeSpec, FactorDraw
+from falldata.sim.factors import FACTORS
+from falldata.sim.factors.foot_trip import apply_trip_geometry
+from falldata.damage.metrics import DamageLayout, contact_forces, ground_impulse_ns, link_ground_forces
+from falldata.sim.falls import FallConfirmConfig
+from falldata.sim.columns import PHYSICS_STATE_SPEC
+from falldata.contracts.walking import CONTROL_DT_S
+from falldata.sim.robot import SIM_DT_S, SUBSTEPS
+from falldata.sim.simulator import FallSimulator
 
 G = 9.81
 POST_IMPACT_S = 0.3
@@ -266,7 +266,7 @@ def test_physics_state_restores_every_step_exactly(robot, policy, episodes, help
 def test_foot_trip_episode_restores_on_the_rebuilt_scene(robot, policy, episodes, helpers):
     """After a foot-trip onset the state restores only on a model rebuilt from the recorded
     geometry (and dynamics); the trip box is really in the robot's way."""
-    from falldata.factors.dynamics_mismatch import apply_dynamics_mismatch
+    from falldata.sim.factors.dynamics_mismatch import apply_dynamics_mismatch
 
     res = episodes[MODIFYING.episode_index]
     states = res.frames["physics_state"]
@@ -325,7 +325,7 @@ def test_peak_columns_are_the_substep_maxima_and_torques_respect_limits(robot, p
             tau.append(np.abs(data.qfrc_actuator[robot.dof_adr]))
             lim.append(np.abs(data.sensordata[robot.limit_torque_adr]))
             contact.append(np.linalg.norm(data.sensordata[robot.body_contact_adr[:, 1:4]], axis=1))
-            # J_step as falldata.damage computes it, from MuJoCo's contact list (not the sensors)
+            # J_step as falldata.damage.metrics computes it, from MuJoCo's contact list (not the sensors)
             links = link_ground_forces(contact_forces(model, data), layout, len(layout.link_names))
             j_step.append(ground_impulse_ns(links, SIM_DT_S))
         assert f["peak.ground_impulse_ns"][k, 0] == pytest.approx(max(j_step), rel=1e-4, abs=1e-6)

@@ -1,4 +1,4 @@
-"""`falldata view` (falldata.viewer): what the Rerun recording holds, read back with the Rerun SDK.
+"""`falldata view` (falldata.view.viewer): what the Rerun recording holds, read back with the Rerun SDK.
 
 One small real dataset per module (seed 3, shards of 2, until one episode fell); its fall
 is exported as MCAP once and viewed into an .rrd, which the tests read back chunk by
@@ -27,8 +27,8 @@ from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
 from falldata.labels import DEFAULT_T1, DEFAULT_T2, frame_labels, label_dataset, open_labels, parse_boundary
-from falldata.mcap_export import export_episode_mcap
-from falldata.viewer import _mujoco_robot, load_robot_view, view_episode
+from falldata.mcap.export import export_episode_mcap
+from falldata.view.viewer import _mujoco_robot, load_robot_view, view_episode
 
 STEP_NS = 20_000_000
 

@@ -10,14 +10,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from falldata import SCHEMA_VERSION, __version__
-from falldata.config import GenerateConfig
+from falldata.sim.config import GenerateConfig
 from falldata.dataset.layout import CHUNK_SIZE, CODEBASE_VERSION, DATA_PATH, shard_files
 from falldata.dataset.storage import Storage
 from falldata.dataset.writer import TASK
-from falldata.factors import FACTOR_NAMES
-from falldata.features import INDEX_FEATURES, Feature
-from falldata.nominal import CONTROL_DT_S, PolicyContract
-from falldata.robot import SIM_DT_S, SUBSTEPS, RobotModel
+from falldata.sim.factors import FACTOR_NAMES
+from falldata.sim.columns import INDEX_FEATURES, Feature
+from falldata.contracts.walking import CONTROL_DT_S, PolicyContract
+from falldata.sim.robot import SIM_DT_S, SUBSTEPS, RobotModel
 
 FPS = int(round(1.0 / CONTROL_DT_S))
 
@@ -73,7 +73,7 @@ def falldata_json(config: GenerateConfig, policy: PolicyContract, robot: RobotMo
         },
         "outcomes": {
             "fall": "a non-foot contact with the world confirmed by a loss of support within the window "
-                    "(falldata.falls); impact_time_s = that contact",
+                    "(falldata.sim.falls); impact_time_s = that contact",
             "recovered_contact": "non-foot contacts (contact_events_json), none followed by a fall",
             "recovered": "no non-foot contact", "invalid": "simulation diverged (invalid_reason)",
             "confirmation": config.to_json()["fall"],

@@ -16,9 +16,9 @@ import pyarrow as pa
 from falldata import __version__
 from falldata.dataset.layout import parquet_bytes, shard_files, shard_location
 from falldata.dataset.storage import Storage
-from falldata.factors import FACTOR_NAMES
-from falldata.features import INDEX_FEATURES, Feature
-from falldata.simulator import EpisodeResult
+from falldata.sim.factors import FACTOR_NAMES
+from falldata.sim.columns import INDEX_FEATURES, Feature
+from falldata.sim.simulator import EpisodeResult
 
 TASK = "walk under perturbations"
 
@@ -62,16 +62,7 @@ def frame_table(results: Sequence[EpisodeResult], features: dict[str, Feature], 
 def episode_record(result: EpisodeResult) -> dict:
     """The per-episode row (JSON-able); `factors_json` holds every sampled and realised value."""
     spec = result.spec
-    factors = [
-        {
-            "name": d.name,
-            "params": d.params,
-            "planned_onset_s": d.onset_s,
-            "onset_s": result.factor_onsets_s.get(d.name),
-            "realized": result.realized.get(d.name),
-        }
-        for d in spec.factors
-    ]
+    factors = result.factor_records()
     onsets = [f["onset_s"] for f in factors if f["onset_s"] is not None]
     return {
         "episode_index": spec.episode_index,

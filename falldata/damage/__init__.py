@@ -1,0 +1,2 @@
+"""Fall damage: the paper's metrics (tau, f_joint, f_contact, J, N_illegal, ...) per trial,
+their statistics and tables (`metrics`)."""

@@ -1,0 +1,493 @@
+"""Fall-damage metrics of one trial (paper "Damage Mitigation"), measured from MuJoCo state.
+
+Update a `DamageAccumulator` after every `mj_step`; `metrics()` gives the trial's peaks as
+a `DamageMetrics`, and `summarise` turns many trials into the paper's table (mean ± std).
+Each per-step quantity is its own function below, so the protective policy's reward can
+reuse them one by one (`DamageAccumulator.update` also returns the step's `StepDamage`).
+
+Definitions (peak over all sim steps of a trial unless said otherwise):
+- tau, joint load torque (N*m): per joint, |qfrc_constraint| at its dof, i.e. the torque
+  that the constraint reactions put on the joint: contact forces anywhere on the joint's
+  subtree mapped through J^T, the joint-limit stop, dof friction loss. The motor output is
+  excluded, as the paper's reward defines it ("external torques ... from constraint
+  reactions and external loads (excluding motor output)"): adding the motor would cancel
+  the very load it resists (a knee holding body weight would read ~0), and the load is
+  what R_torque compares with the motor's rating. It can exceed the motor limit by far,
+  as the paper's 613 N*m nominal-policy mean does. Gravity on a link's own subtree and
+  inertial loads are not constraint reactions and are not counted (a hanging arm's
+  ~1 N*m; standing, the knees read the ~18 N*m that the ground puts on them).
+- f_joint, joint reaction force (N): per body, |force part of cfrc_int|: the force its
+  parent exerts on it through the joint (mj_rnePostConstraint).
+- f_contact (N): per link, |vector sum of its ground contact forces|; "ground" is every
+  geom of a static body (world-welded): floor, trip obstacles, terrain.
+- J, whole-body impulse (N*s), in two named forms, both from the step's ground impulse
+  |vector sum of all ground contact forces on the robot| * timestep:
+  J_step (`max_step_ground_impulse_ns`): the largest single sim step's, the paper's
+  definition ("within a single simulation time step", the instantaneous impact spike);
+  J_cum (`cumulative_ground_impulse_ns`): the sum over all sim steps of the trial, the
+  paper's "lowest cumulative impulse" (energy dissipated through the ground; a body
+  resting for N steps adds m*g*N*dt, so it also grows with the time spent on the ground).
+- illegal contact: a protected geom (head, hands) touching anything that is not its own
+  or an adjacent (parent/child) link, ground included. Reported per trial as whether any
+  occurred, on how many sim steps, and how many separate collisions (contact onsets per
+  protected part).
+- N_limit: the most joints beyond their position range at one sim step (MuJoCo's stops
+  are soft: a joint pressed on its stop sits slightly beyond it and counts, unless
+  DamageLayout.limit_tolerance is set).
+- R_torque: max over joints of tau / rated torque (the joint's actuatorfrcrange).
+Contacts between adjacent links are excluded everywhere: overlapping collision meshes of
+articulated neighbours make the solver produce large non-physical forces, and the paper
+measures their real interaction through the joint reaction force instead. The filter is
+on the metrics only: the solver still resolves such contacts, so they reach f_joint and tau.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Mapping, Sequence
+
+import mujoco
+import numpy as np
+
+from falldata.errors import FalldataError
+
+#: A contact whose normal force is at most this is not a collision (solver round-off).
+CONTACT_FORCE_EPS_N = 1e-6
+#: Sensor types that make mj_step run mj_rnePostConstraint (fills cfrc_int) by itself.
+_RNE_POST_SENSORS = {
+    int(mujoco.mjtSensor.mjSENS_ACCELEROMETER), int(mujoco.mjtSensor.mjSENS_FORCE),
+    int(mujoco.mjtSensor.mjSENS_TORQUE), int(mujoco.mjtSensor.mjSENS_FRAMELINACC),
+    int(mujoco.mjtSensor.mjSENS_FRAMEANGACC),
+}
+_LIMIT_JOINT = int(mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT)   # a plain int: numpy compares it fast
+_ELLIPTIC = int(mujoco.mjtCone.mjCONE_ELLIPTIC)
+#: Joint types with one dof, the only ones a joint torque and a position limit apply to.
+_SCALAR_JOINTS = {int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)}
+
+
+# -- what is measured -----------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class DamageLayout:
+    """Which bodies, joints and geoms the metrics look at, as index maps into one model."""
+
+    link_names: tuple[str, ...]
+    link_body_ids: np.ndarray          # [L] body id per link
+    body_link: np.ndarray              # [nbody] link row per body, -1 if not a link
+    geom_link: np.ndarray              # [ngeom] link row of each geom's body, -1 if none
+    geom_is_ground: np.ndarray         # [ngeom] geom belongs to a static (world-welded) body
+    geom_part: np.ndarray              # [ngeom] protected part index, -1 if not protected
+    part_names: tuple[str, ...]
+    adjacent: np.ndarray               # [nbody, nbody] same link or parent/child links
+    joint_names: tuple[str, ...]
+    dof_adr: np.ndarray                # [J]
+    qpos_adr: np.ndarray               # [J]
+    joint_range: np.ndarray            # [J, 2] rad (or m for slide joints)
+    joint_limited: np.ndarray          # [J] bool
+    torque_limit_nm: np.ndarray        # [J] rated torque; inf where the joint has none
+    limit_tolerance: float = 0.0       # a joint counts as beyond its range past this margin
+
+    @classmethod
+    def from_robot(cls, robot, limit_tolerance: float = 0.0) -> "DamageLayout":
+        """The G1 as built by falldata.sim.robot.build_robot: its bodies, 29 joints, head and hands."""
+        model = robot.model
+        ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in robot.joint_names]
+        return cls._build(
+            model, np.asarray(robot.body_ids), robot.protected_geom_ids, list(robot.joint_names),
+            np.asarray(ids), np.asarray(robot.torque_limit, dtype=np.float64), limit_tolerance,
+        )
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, protected_geoms: Mapping[str, Sequence[str]] | None = None,
+                   joints: Sequence[str] | None = None, limit_tolerance: float = 0.0) -> "DamageLayout":
+        """Any model: links = all non-static bodies, joints = named ones (default all hinge/slide)."""
+        links = np.array([b for b in range(1, model.nbody) if model.body_weldid[b] != 0], dtype=np.int64)
+        if joints is None:
+            joint_ids = np.array([j for j in range(model.njnt) if int(model.jnt_type[j]) in _SCALAR_JOINTS],
+                                 dtype=np.int64)
+        else:
+            joint_ids = np.array([_require_id(model, mujoco.mjtObj.mjOBJ_JOINT, n, "joint") for n in joints],
+                                 dtype=np.int64)
+        names = [model.joint(int(j)).name for j in joint_ids]
+        protected = {part: [_require_id(model, mujoco.mjtObj.mjOBJ_GEOM, g, "geom") for g in geoms]
+                     for part, geoms in (protected_geoms or {}).items()}
+        rated = np.where(model.jnt_actfrclimited[joint_ids].astype(bool),
+                         np.abs(model.jnt_actfrcrange[joint_ids, 1]), np.inf) if len(joint_ids) else np.zeros(0)
+        return cls._build(model, links, protected, names, joint_ids, rated, limit_tolerance)
+
+    @classmethod
+    def _build(cls, model, links, protected, joint_names, joint_ids, rated, limit_tolerance) -> "DamageLayout":
+        body_link = np.full(model.nbody, -1, dtype=np.int64)
+        body_link[links] = np.arange(len(links))
+        geom_part = np.full(model.ngeom, -1, dtype=np.int64)
+        for k, geom_ids in enumerate(protected.values()):
+            geom_part[list(geom_ids)] = k
+        joint_ids = np.asarray(joint_ids, dtype=np.int64)
+        non_scalar = [n for n, j in zip(joint_names, joint_ids)
+                      if int(model.jnt_type[j]) not in _SCALAR_JOINTS]
+        if non_scalar:
+            raise FalldataError(f"damage metrics need hinge or slide joints, got {non_scalar}")
+        return cls(
+            link_names=tuple(model.body(int(b)).name for b in links),
+            link_body_ids=np.asarray(links, dtype=np.int64),
+            body_link=body_link,
+            geom_link=body_link[model.geom_bodyid],
+            geom_is_ground=model.body_weldid[model.geom_bodyid] == 0,
+            geom_part=geom_part,
+            part_names=tuple(protected),
+            adjacent=adjacent_bodies(model),
+            joint_names=tuple(joint_names),
+            dof_adr=model.jnt_dofadr[joint_ids].copy(),
+            qpos_adr=model.jnt_qposadr[joint_ids].copy(),
+            joint_range=model.jnt_range[joint_ids].copy(),
+            joint_limited=model.jnt_limited[joint_ids].astype(bool),
+            torque_limit_nm=np.asarray(rated, dtype=np.float64),
+            limit_tolerance=float(limit_tolerance),
+        )
+
+
+def _require_id(model: mujoco.MjModel, obj, name: str, kind: str) -> int:
+    index = mujoco.mj_name2id(model, obj, name)
+    if index < 0:
+        raise FalldataError(f"model has no {kind} named {name!r}")
+    return index
+
+
+def adjacent_bodies(model: mujoco.MjModel) -> np.ndarray:
+    """[nbody, nbody] bool: bodies on the same rigid link or on parent/child links.
+
+    Links are weld groups (a body without joints moves with its parent), as in MuJoCo's own
+    parent filter. Static bodies (the ground) are adjacent to nothing: ground contact always counts.
+    """
+    weld = model.body_weldid
+    parent_weld = weld[model.body_parentid[weld]]
+    same = weld[:, None] == weld[None, :]
+    parent_child = (parent_weld[:, None] == weld[None, :]) | (weld[:, None] == parent_weld[None, :])
+    moving = weld != 0
+    return (same | parent_child) & moving[:, None] & moving[None, :]
+
+
+# -- per-step quantities -----------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class ContactSet:
+    """The step's active contacts, their force on geom2 (world frame, N) and what they touch."""
+
+    geom: np.ndarray          # [k, 2]
+    force_world_n: np.ndarray  # [k, 3] force exerted on geom2 (geom1 gets the opposite)
+    normal_force_n: np.ndarray  # [k]
+
+
+def contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> ContactSet:
+    """Forces of all contacts in the constraint solver, decoded without a per-contact loop.
+
+    Same result as mj_contactForce: elliptic cones store the contact-frame force directly;
+    pyramidal cones store edge forces f_j, with normal = sum f_j and tangent i =
+    (f_2i - f_2i+1) * mu_i (MuJoCo's mju_decodePyramid).
+    """
+    con = data.contact
+    active = np.flatnonzero(con.efc_address[: data.ncon] >= 0)
+    k = len(active)
+    local = np.zeros((k, 3))
+    if k:
+        adr, dim = con.efc_address[active], con.dim[active]
+        efc = data.efc_force
+        if model.opt.cone == _ELLIPTIC:
+            for d in np.unique(dim):
+                sel = dim == d
+                width = min(int(d), 3)
+                local[sel, :width] = efc[adr[sel, None] + np.arange(width)]
+        else:
+            for d in np.unique(dim):
+                sel = dim == d
+                if d == 1:
+                    local[sel, 0] = efc[adr[sel]]
+                    continue
+                edges = efc[adr[sel, None] + np.arange(2 * (int(d) - 1))]
+                mu = con.friction[active[sel], :2]
+                local[sel, 0] = edges.sum(axis=1)
+                local[sel, 1] = (edges[:, 0] - edges[:, 1]) * mu[:, 0]
+                local[sel, 2] = (edges[:, 2] - edges[:, 3]) * mu[:, 1]
+    frame = con.frame[active].reshape(k, 3, 3)      # rows: normal, tangent 1, tangent 2
+    world = np.einsum("ki,kij->kj", local, frame)
+    return ContactSet(geom=con.geom[active].copy(), force_world_n=world, normal_force_n=local[:, 0])
+
+
+def link_ground_forces(contacts: ContactSet, layout: DamageLayout, n_links: int) -> np.ndarray:
+    """[L, 3] net ground reaction force on each link, world frame (N)."""
+    out = np.zeros((n_links, 3))
+    g1, g2 = contacts.geom[:, 0], contacts.geom[:, 1]
+    # geom1 on the ground, geom2 on a link: the link gets +force; the other way round, -force.
+    on_g2 = layout.geom_is_ground[g1] & (layout.geom_link[g2] >= 0)
+    on_g1 = layout.geom_is_ground[g2] & (layout.geom_link[g1] >= 0)
+    np.add.at(out, layout.geom_link[g2[on_g2]], contacts.force_world_n[on_g2])
+    np.add.at(out, layout.geom_link[g1[on_g1]], -contacts.force_world_n[on_g1])
+    return out
+
+
+def ground_impulse_ns(link_forces_n: np.ndarray, timestep_s: float) -> float:
+    """|total ground reaction force on the robot| * dt (N*s)."""
+    return float(np.linalg.norm(link_forces_n.sum(axis=0)) * timestep_s)
+
+
+def _non_adjacent(contacts: ContactSet, model: mujoco.MjModel, layout: DamageLayout) -> np.ndarray:
+    bodies = model.geom_bodyid[contacts.geom]
+    return ~layout.adjacent[bodies[:, 0], bodies[:, 1]]
+
+
+def self_contact_force_n(contacts: ContactSet, model: mujoco.MjModel, layout: DamageLayout) -> float:
+    """Largest |force| of one contact between two non-adjacent links of the robot (N)."""
+    links = layout.geom_link[contacts.geom]
+    mask = (links >= 0).all(axis=1) & _non_adjacent(contacts, model, layout)
+    return float(np.linalg.norm(contacts.force_world_n[mask], axis=1).max(initial=0.0))
+
+
+def illegal_contact_parts(contacts: ContactSet, model: mujoco.MjModel, layout: DamageLayout) -> np.ndarray:
+    """[parts] bool: the protected part touches the ground or a non-adjacent link this step."""
+    out = np.zeros(len(layout.part_names), dtype=bool)
+    parts = layout.geom_part[contacts.geom]                       # [k, 2]
+    touching = (contacts.normal_force_n > CONTACT_FORCE_EPS_N) & _non_adjacent(contacts, model, layout)
+    for side in (0, 1):
+        hit = touching & (parts[:, side] >= 0)
+        out[parts[hit, side]] = True
+    return out
+
+
+def joint_load_torques_nm(data: mujoco.MjData, layout: DamageLayout) -> np.ndarray:
+    """[J] signed torque of all constraint reactions on each joint (qfrc_constraint at its dof)."""
+    return data.qfrc_constraint[layout.dof_adr].copy()
+
+
+def joint_limit_torques_nm(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> np.ndarray:
+    """[J] signed torque of the joint-limit stops alone (J^T of the limit rows' forces)."""
+    rows = data.efc_type == _LIMIT_JOINT
+    if not rows.any():
+        return np.zeros(len(layout.dof_adr))
+    force = np.where(rows, data.efc_force, 0.0)
+    qfrc = np.zeros(model.nv)
+    mujoco.mj_mulJacTVec(model, data, qfrc, force)
+    return qfrc[layout.dof_adr]
+
+
+def joint_reaction_forces_n(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> np.ndarray:
+    """[L] |force| each link receives from its parent through its joint (cfrc_int, N).
+
+    mj_step fills cfrc_int only when the model has an acceleration-stage sensor (the G1 has
+    accelerometers). Otherwise it is computed here, after the step: it then uses the new
+    qvel with the step's accelerations, a one-step lag in the velocity-product terms only.
+    """
+    if not data.flg_rnepost:
+        mujoco.mj_rnePostConstraint(model, data)
+    return np.linalg.norm(data.cfrc_int[layout.link_body_ids, 3:6], axis=1)
+
+
+def joint_limit_violations(data: mujoco.MjData, layout: DamageLayout) -> int:
+    """Number of limited joints beyond their position range (by more than the tolerance)."""
+    q = data.qpos[layout.qpos_adr]
+    low = q < layout.joint_range[:, 0] - layout.limit_tolerance
+    high = q > layout.joint_range[:, 1] + layout.limit_tolerance
+    return int(((low | high) & layout.joint_limited).sum())
+
+
+@dataclass(frozen=True, eq=False)
+class StepDamage:
+    """Everything the metrics need from one sim step (also the raw material of a reward)."""
+
+    link_ground_force_n: np.ndarray     # [L, 3] world frame
+    ground_impulse_ns: float
+    self_contact_force_n: float
+    illegal_parts: np.ndarray           # [parts] bool
+    joint_torque_nm: np.ndarray         # [J] signed constraint load torque
+    joint_limit_torque_nm: np.ndarray   # [J] signed
+    joint_reaction_force_n: np.ndarray  # [L]
+    n_limit_violations: int
+
+
+def measure_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> StepDamage:
+    """The damage quantities of the step mj_step just took (forces are the step's own)."""
+    contacts = contact_forces(model, data)
+    forces = link_ground_forces(contacts, layout, len(layout.link_body_ids))
+    return StepDamage(
+        link_ground_force_n=forces,
+        ground_impulse_ns=ground_impulse_ns(forces, model.opt.timestep),
+        self_contact_force_n=self_contact_force_n(contacts, model, layout),
+        illegal_parts=illegal_contact_parts(contacts, model, layout),
+        joint_torque_nm=joint_load_torques_nm(data, layout),
+        joint_limit_torque_nm=joint_limit_torques_nm(model, data, layout),
+        joint_reaction_force_n=joint_reaction_forces_n(model, data, layout),
+        n_limit_violations=joint_limit_violations(data, layout),
+    )
+
+
+# -- one trial -------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class DamageMetrics:
+    """Peaks (and the cumulative impulse) of one trial; TABLE_COLUMNS names the table's."""
+
+    max_joint_torque_nm: float              # tau
+    max_joint_reaction_force_n: float       # f_joint
+    max_contact_force_n: float              # f_contact
+    max_step_ground_impulse_ns: float       # J_step: largest single-sim-step ground impulse
+    cumulative_ground_impulse_ns: float     # J_cum: sum over the trial's sim steps
+    illegal_contact: bool                   # N_illegal: did any occur
+    illegal_contact_steps: int              # sim steps with an illegal contact
+    illegal_contact_events: int             # separate collisions (onsets per protected part)
+    max_joint_limit_violations: int         # N_limit
+    max_torque_ratio: float                 # R_torque
+    max_limit_torque_nm: float              # the joint-limit stops' share of tau, alone
+    max_self_contact_force_n: float         # non-adjacent link-link contacts
+    n_sim_steps: int
+    joint_torque_peak_nm: np.ndarray = field(repr=False)      # [J]
+    joint_reaction_peak_n: np.ndarray = field(repr=False)     # [L]
+    contact_force_peak_n: np.ndarray = field(repr=False)      # [L]
+    illegal_steps_by_part: dict[str, int] = field(default_factory=dict)
+    #: MuJoCo warned of a bad qacc (the simulation diverged, then may have come back finite
+    #: with nonsense peaks of MN): such a trial is recorded but left out of the tables.
+    diverged: bool = False
+
+
+class DamageAccumulator:
+    """Running peaks of one trial; call `update(data)` after every mj_step, then `metrics()`."""
+
+    def __init__(self, layout: DamageLayout, model: mujoco.MjModel):
+        self.layout, self.model = layout, model
+        self.reset()
+
+    def reset(self) -> None:
+        n_joints, n_links, n_parts = len(self.layout.dof_adr), len(self.layout.link_body_ids), len(self.layout.part_names)
+        self._torque = np.zeros(n_joints)
+        self._limit_torque = np.zeros(n_joints)
+        self._reaction = np.zeros(n_links)
+        self._contact = np.zeros(n_links)
+        self._impulse = 0.0
+        self._impulse_sum = 0.0
+        self._self_contact = 0.0
+        self._n_limit = 0
+        self._illegal_steps = 0
+        self._part_steps = np.zeros(n_parts, dtype=np.int64)
+        self._events = 0
+        self._was_illegal = np.zeros(n_parts, dtype=bool)
+        self._steps = 0
+
+    def update(self, data: mujoco.MjData) -> StepDamage:
+        step = measure_step(self.model, data, self.layout)
+        np.maximum(self._torque, np.abs(step.joint_torque_nm), out=self._torque)
+        np.maximum(self._limit_torque, np.abs(step.joint_limit_torque_nm), out=self._limit_torque)
+        np.maximum(self._reaction, step.joint_reaction_force_n, out=self._reaction)
+        np.maximum(self._contact, np.linalg.norm(step.link_ground_force_n, axis=1), out=self._contact)
+        self._impulse = max(self._impulse, step.ground_impulse_ns)
+        self._impulse_sum += step.ground_impulse_ns
+        self._self_contact = max(self._self_contact, step.self_contact_force_n)
+        self._n_limit = max(self._n_limit, step.n_limit_violations)
+        self._illegal_steps += int(step.illegal_parts.any())
+        self._part_steps += step.illegal_parts
+        self._events += int((step.illegal_parts & ~self._was_illegal).sum())
+        self._was_illegal = step.illegal_parts
+        self._steps += 1
+        return step
+
+    def metrics(self) -> DamageMetrics:
+        if self._steps == 0:
+            raise FalldataError("no simulation steps were measured: call update(data) after each mj_step")
+        return DamageMetrics(
+            max_joint_torque_nm=float(self._torque.max(initial=0.0)),
+            max_joint_reaction_force_n=float(self._reaction.max(initial=0.0)),
+            max_contact_force_n=float(self._contact.max(initial=0.0)),
+            max_step_ground_impulse_ns=self._impulse,
+            cumulative_ground_impulse_ns=self._impulse_sum,
+            illegal_contact=self._illegal_steps > 0,
+            illegal_contact_steps=self._illegal_steps,
+            illegal_contact_events=self._events,
+            max_joint_limit_violations=self._n_limit,
+            max_torque_ratio=torque_ratio(self._torque, self.layout.torque_limit_nm),
+            max_limit_torque_nm=float(self._limit_torque.max(initial=0.0)),
+            max_self_contact_force_n=self._self_contact,
+            n_sim_steps=self._steps,
+            joint_torque_peak_nm=self._torque.copy(),
+            joint_reaction_peak_n=self._reaction.copy(),
+            contact_force_peak_n=self._contact.copy(),
+            illegal_steps_by_part=dict(zip(self.layout.part_names, self._part_steps.tolist())),
+        )
+
+
+def torque_ratio(torque_nm: np.ndarray, rated_nm: np.ndarray) -> float:
+    """max_i |tau_i| / rated_i; joints without a rating (inf) contribute 0."""
+    if len(torque_nm) == 0:
+        return 0.0
+    return float((np.abs(torque_nm) / rated_nm).max())
+
+
+# -- many trials -------------------------------------------------------------------------------
+#: (DamageMetrics field, paper column) in the paper's table order; J in both forms (J_step is
+#: the paper's definition, J_cum its "cumulative impulse" remark).
+TABLE_COLUMNS = (
+    ("max_joint_torque_nm", "tau (N*m)"),
+    ("max_joint_reaction_force_n", "f_joint (N)"),
+    ("max_contact_force_n", "f_contact (N)"),
+    ("max_step_ground_impulse_ns", "J_step (N*s)"),
+    ("cumulative_ground_impulse_ns", "J_cum (N*s)"),
+    ("illegal_contact", "N_illegal"),
+    ("max_joint_limit_violations", "N_limit"),
+    ("max_torque_ratio", "R_torque"),
+)
+_SCALAR_FIELDS = tuple(f.name for f in fields(DamageMetrics)
+                       if f.name not in ("joint_torque_peak_nm", "joint_reaction_peak_n",
+                                         "contact_force_peak_n", "illegal_steps_by_part"))
+
+
+def summarise(trials: Sequence[DamageMetrics]) -> dict:
+    """Mean and std (sample std, 0 for one trial) of every scalar metric over trials, plus
+    `illegal_contact_share`: the fraction of trials with an illegal contact (the paper's %)."""
+    if not trials:
+        raise FalldataError("no trials to summarise")
+    out: dict = {"n_trials": len(trials)}
+    for name in _SCALAR_FIELDS:
+        values = np.array([float(getattr(t, name)) for t in trials])
+        std = float(values.std(ddof=1)) if len(values) > 1 else 0.0
+        out[name] = {"mean": float(values.mean()), "std": std}
+    out["illegal_contact_share"] = out["illegal_contact"]["mean"]
+    return out
+
+
+def paired_difference(reference: np.ndarray, other: np.ndarray, resamples: int = 2000, seed: int = 0) -> dict:
+    """Mean of other - reference over the same states, with a 95% bootstrap interval.
+
+    Trials of two controllers from the same init states are paired: the state's own
+    severity cancels in the difference, so the interval is much tighter than the two
+    std columns suggest. Percentile bootstrap over states, `resamples` draws, fixed seed.
+    """
+    reference, other = np.asarray(reference, dtype=np.float64), np.asarray(other, dtype=np.float64)
+    if reference.shape != other.shape or reference.ndim != 1 or len(reference) == 0:
+        raise FalldataError("paired trials must be two equally long, non-empty series")
+    delta = other - reference
+    rng = np.random.default_rng(seed)
+    means = delta[rng.integers(0, len(delta), size=(resamples, len(delta)))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return {"mean": float(delta.mean()), "ci95": [float(low), float(high)]}
+
+
+def format_paired_table(reference: str, paired: Mapping[str, dict]) -> str:
+    """Markdown: per controller, the paired mean difference to `reference` [95% CI] per column."""
+    header = f"| method - {reference} | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (len(TABLE_COLUMNS) + 1)]
+    for method, columns in paired.items():
+        cells = []
+        for name, _ in TABLE_COLUMNS:
+            d = columns[name]
+            scale, unit = (100.0, " pp") if name == "illegal_contact" else (1.0, "")
+            cells.append(f"{scale * d['mean']:+.4g}{unit} [{scale * d['ci95'][0]:+.3g}, {scale * d['ci95'][1]:+.3g}]")
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def format_table(summaries: Mapping[str, dict]) -> str:
+    """The paper's table as Markdown: one row per method (name -> summarise(...))."""
+    header = "| method | n | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (len(TABLE_COLUMNS) + 2)]
+    for method, s in summaries.items():
+        cells = []
+        for name, _ in TABLE_COLUMNS:
+            if name == "illegal_contact":
+                cells.append(f"{100 * s['illegal_contact_share']:.0f}%")
+            else:
+                cells.append(f"{s[name]['mean']:.4g} ± {s[name]['std']:.3g}")
+        lines.append(f"| {method} | {s['n_trials']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

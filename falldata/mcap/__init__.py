@@ -1,0 +1,1 @@
+"""Episodes as MCAP files (Foxglove schemas) that third-party readers open."""

@@ -1,0 +1,152 @@
+"""`falldata eval-damage`: roll every initial state under each controller, report the damage.
+
+Each trial switches to the controller at the init state and runs the paper's protective
+episode (40 control steps at 50 Hz, PD at 200 Hz); the metrics are falldata.damage.metrics's. A
+state of an episode with dynamics mismatch keeps it: the controller's gains are multiplied
+by the state's stiffness/damping scales (falldata.protect.init_states.state_gain_scales).
+Trials run in worker processes (each builds the robot once); results are the paper's
+table, one row per controller, as Markdown and JSON, every trial in `trials.parquet`, and,
+with two or more controllers, each one's paired difference to the first (same states,
+95% bootstrap interval).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from falldata.protect.controllers import BASELINES, OnnxController, make_baseline, rollout_protective_episode
+from falldata.damage.metrics import (
+    TABLE_COLUMNS, DamageAccumulator, DamageLayout, format_paired_table, format_table, paired_difference, summarise,
+)
+from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
+from falldata.errors import FalldataError
+from falldata.protect.init_states import open_init_states, state_gain_scales
+from falldata.contracts.walking import NominalPolicy
+from falldata.progress import counter
+from falldata.sim.restore import episode_model, restore_step
+from falldata.sim.robot import build_robot
+
+
+def check_controller_name(name: str) -> None:
+    if name in BASELINES:
+        return
+    if name.endswith(".onnx"):
+        OnnxController(name)         # refuses a missing or mismatched file now, not in a worker
+        return
+    raise FalldataError(f"unknown controller {name!r}: use {', '.join(BASELINES)} or PATH.onnx")
+
+
+def _controller(name: str, policy: NominalPolicy, nominal_input: np.ndarray | None):
+    if name == "nominal":
+        return make_baseline("nominal", policy, observation_history=nominal_input)
+    if name in BASELINES:
+        return make_baseline(name, policy)
+    return OnnxController(name)
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(policy_name: str, robot_xml: str | None) -> None:
+    policy = NominalPolicy(policy_name)
+    robot = build_robot(policy.contract, robot_xml)
+    _WORKER.update(policy=policy, robot=robot)
+
+
+def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
+    policy, robot = _WORKER["policy"], _WORKER["robot"]
+    results = []
+    for row in rows:
+        model = episode_model(robot, row["factors_json"], row["time_s"])
+        data = restore_step(model, row["physics_state"])
+        nominal_input = row["nominal_policy_input"][None] if row["has_nominal_input"] else None
+        controller = _controller(controller_name, policy, nominal_input)
+        accumulator = DamageAccumulator(DamageLayout.from_robot(robot), model)
+        metrics = rollout_protective_episode(robot, model, data, controller, accumulator=accumulator,
+                                             gain_scale=row["gain_scale"])
+        results.append({k: v for k, v in asdict(metrics).items() if np.isscalar(v)})
+    return results
+
+
+def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = None, limit: int | None = None,
+                robot_xml: Path | None = None, out_dir: Path | None = None, progress: bool = False) -> dict:
+    """Evaluate `controllers` on the init-state set; returns {controller: summary}."""
+    if not controllers:
+        raise FalldataError("give at least one --controller")
+    for name in controllers:
+        check_controller_name(name)
+    init = open_init_states(init_dir)
+    policy_name = init.manifest["source"].get("policy", "ppo")
+    policy = NominalPolicy(policy_name)
+    xml = robot_xml or (init.manifest["robot"]["xml"] if Path(init.manifest["robot"]["xml"]).is_file() else None)
+    robot = build_robot(policy.contract, xml)
+    if robot.model_sha256 != init.manifest["robot"]["sha256"]:
+        raise FalldataError(f"init-state set {init_dir} was made with another robot model (sha256 differs)")
+    states = init.states()
+    n = len(states["physics_state"]) if limit is None else min(limit, len(states["physics_state"]))
+    scales = state_gain_scales(states)
+    rows = [{**{key: states[key][i] for key in ("physics_state", "factors_json", "time_s", "nominal_policy_input",
+                                                "has_nominal_input")}, "gain_scale": scales[i]} for i in range(n)]
+    workers = max(1, workers or os.cpu_count() or 1)
+    chunk = max(1, min(32, n // (4 * workers) or 1))
+    batches = [rows[i: i + chunk] for i in range(0, n, chunk)]
+    summaries: dict[str, dict] = {}
+    per_controller: dict[str, list[dict]] = {}
+    context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    with counter("eval-damage", n * len(controllers), progress) as advance, ProcessPoolExecutor(
+            max_workers=workers, mp_context=context, initializer=_init_worker,
+            initargs=(policy_name, xml and str(xml))) as pool:
+        for name in controllers:
+            trials: list[dict] = []
+            for result in pool.map(_run_trials, [name] * len(batches), batches):
+                trials.extend(result)
+                advance(len(result))
+            summaries[name] = summarise([_Metrics(t) for t in trials if not t["diverged"]])
+            summaries[name]["diverged_trials"] = sum(bool(t["diverged"]) for t in trials)
+            per_controller[name] = trials
+    out_dir = Path(out_dir) if out_dir else Path(init_dir) / "eval"
+    reference = controllers[0]
+    # Pairs on the states where neither trial diverged.
+    paired = {}
+    for name, trials in per_controller.items():
+        if name == reference:
+            continue
+        kept = [i for i, (a, b) in enumerate(zip(per_controller[reference], trials))
+                if not (a["diverged"] or b["diverged"])]
+        paired[name] = {column: paired_difference([per_controller[reference][i][column] for i in kept],
+                                                  [trials[i][column] for i in kept])
+                        for column, _ in TABLE_COLUMNS}
+    table = format_table(summaries)
+    diverged = {name: s["diverged_trials"] for name, s in summaries.items() if s["diverged_trials"]}
+    if diverged:
+        table += ("\n\nLeft out, diverged (MuJoCo bad-qacc warning): "
+                  + ", ".join(f"{name} {k} trial{'s' if k != 1 else ''}" for name, k in diverged.items()))
+    if paired:
+        table += "\n\nPaired differences (same states; mean [95% bootstrap interval]):\n\n"
+        table += format_paired_table(reference, paired)
+    atomic_write_bytes(out_dir / "trials.parquet", _trials_parquet(per_controller))
+    atomic_write_bytes(out_dir / "damage.md", (table + "\n").encode())
+    atomic_write_json(out_dir / "damage.json", {"n_states": n, "controllers": summaries, "reference": reference,
+                                                "paired_vs_reference": paired})
+    return {"table": table, "summaries": summaries, "paired": paired, "n_states": n, "out_dir": str(out_dir)}
+
+
+def _trials_parquet(per_controller: dict[str, list[dict]]) -> bytes:
+    """One row per (controller, state): `controller`, `state_index` and every scalar metric."""
+    rows = [{"controller": name, "state_index": i, **trial}
+            for name, trials in per_controller.items() for i, trial in enumerate(trials)]
+    return parquet_bytes(pa.Table.from_pylist(rows))
+
+
+class _Metrics:
+    """Attribute view of a metrics dict (what summarise reads)."""
+
+    def __init__(self, values: dict):
+        self.__dict__.update(values)

@@ -1,0 +1,173 @@
+"""Where shards are simulated: in this process, in local worker processes, or on Ray.
+
+Every executor runs the same function, `simulate_shard(setup, shard_index, episode_limit)`,
+and hands back (shard_index, results). Workers only simulate; the caller writes the
+shards, so a retried task can never write a shard twice.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue as queue_module
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from falldata.sim.config import GenerateConfig
+from falldata.sim.episode import sample_episode
+from falldata.errors import FalldataError
+from falldata.sim.factors.cooccurrence import table_from_json
+
+
+@dataclass(frozen=True)
+class WorkerSetup:
+    """What a worker needs to build its simulator (picklable)."""
+
+    policy: str
+    robot_xml: Path | None
+    config: GenerateConfig
+    n_envs: int
+
+
+_CACHE: dict = {}
+
+
+def _simulator(setup: WorkerSetup):
+    """The worker's simulator, built once per process and setup."""
+    if _CACHE.get("setup") != setup:
+        import mujoco
+
+        from falldata.contracts.walking import NominalPolicy
+        from falldata.sim.robot import build_robot
+        from falldata.sim.simulator import FallSimulator
+
+        # Divergence is detected from MjData.warning and recorded as the episode's
+        # invalid_reason; MuJoCo's default handler would also print it and append to
+        # MUJOCO_LOG.TXT in the working directory.
+        mujoco.set_mju_user_warning(lambda message: None)
+        policy = NominalPolicy(setup.policy)
+        robot = build_robot(policy.contract, setup.robot_xml)
+        _CACHE.update(setup=setup, policy=policy, table=table_from_json(setup.config.factor_table),
+                      sim=FallSimulator(robot, policy, setup.config, setup.n_envs))
+    return _CACHE
+
+
+def shard_episode_ids(shard_index: int, episodes_per_shard: int, episode_limit: int | None) -> range:
+    """Episodes of shard k: [k*S, (k+1)*S), cut at the requested episode count."""
+    first = shard_index * episodes_per_shard
+    last = first + episodes_per_shard
+    return range(first, last if episode_limit is None else min(last, episode_limit))
+
+
+def simulate_shard(setup: WorkerSetup, shard_index: int, episode_limit: int | None, on_episode=None):
+    cache = _simulator(setup)
+    config = setup.config
+    specs = [
+        sample_episode(config, cache["table"], cache["policy"].contract.command_ranges, i)
+        for i in shard_episode_ids(shard_index, config.episodes_per_shard, episode_limit)
+    ]
+    return shard_index, cache["sim"].run(specs, on_episode=on_episode)
+
+
+# -- local processes -----------------------------------------------------------------------
+_PROGRESS_QUEUE = None
+
+
+def _init_process(progress_queue) -> None:
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = progress_queue
+
+
+def _simulate_in_process(setup, shard_index, episode_limit):
+    return simulate_shard(setup, shard_index, episode_limit,
+                          on_episode=lambda result: _PROGRESS_QUEUE.put(bool(result.fell)))
+
+
+class InlineExecutor:
+    """Runs shards one after another in this process (workers=1)."""
+
+    def __init__(self, setup: WorkerSetup, on_episode: Callable[[bool], None]):
+        self.setup, self.on_episode = setup, on_episode
+
+    def run(self, next_shards, deliver) -> None:
+        while tasks := list(next_shards(1)):
+            for shard_index, limit in tasks:
+                deliver(*simulate_shard(self.setup, shard_index, limit, lambda r: self.on_episode(bool(r.fell))))
+
+    def close(self) -> None:
+        pass
+
+
+class ProcessExecutor:
+    """A pool of worker processes, two shards in flight per worker."""
+
+    def __init__(self, setup: WorkerSetup, workers: int, on_episode: Callable[[bool], None]):
+        context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        self.setup, self.workers, self.on_episode = setup, workers, on_episode
+        self.progress = context.Queue()
+        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                        initializer=_init_process, initargs=(self.progress,))
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                self.on_episode(self.progress.get_nowait())
+            except (queue_module.Empty, OSError, ValueError):
+                return
+
+    def run(self, next_shards, deliver) -> None:
+        in_flight: set[Future] = set()
+        while True:
+            for shard_index, limit in next_shards(2 * self.workers - len(in_flight)):
+                in_flight.add(self.pool.submit(_simulate_in_process, self.setup, shard_index, limit))
+            if not in_flight:
+                return
+            done, in_flight = wait(in_flight, timeout=0.2, return_when=FIRST_COMPLETED)
+            self._drain()
+            for future in done:
+                deliver(*future.result())
+
+    def close(self) -> None:
+        self._drain()
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayExecutor:
+    """Each shard is a Ray task; results come back through the object store."""
+
+    @staticmethod
+    def import_ray():
+        try:
+            import ray
+        except ImportError:
+            raise FalldataError("--executor ray needs Ray: pip install 'falldata[ray]'") from None
+        return ray
+
+    def __init__(self, setup: WorkerSetup, address: str | None, on_episode: Callable[[bool], None]):
+        ray = self.import_ray()
+        self.ray, self.setup, self.on_episode = ray, setup, on_episode
+        self.started_here = not ray.is_initialized()
+        if self.started_here:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        self.remote = ray.remote(num_cpus=1, max_retries=3)(simulate_shard)
+        self.slots = max(int(ray.cluster_resources().get("CPU", 1)), 1)
+
+    def run(self, next_shards, deliver) -> None:
+        in_flight: dict = {}
+        while True:
+            for shard_index, limit in next_shards(2 * self.slots - len(in_flight)):
+                in_flight[self.remote.remote(self.setup, shard_index, limit)] = shard_index
+            if not in_flight:
+                return
+            done, _ = self.ray.wait(list(in_flight), num_returns=1, timeout=1.0)
+            for ref in done:
+                del in_flight[ref]
+                shard_index, results = self.ray.get(ref)
+                for result in results:
+                    self.on_episode(bool(result.fell))
+                deliver(shard_index, results)
+
+    def close(self) -> None:
+        if self.started_here:
+            self.ray.shutdown()

@@ -1,0 +1,585 @@
+"""The simulator loop: the nominal policy walking the G1 under failure factors.
+
+`FallSimulator.run` steps a batch of envs in lockstep so that one ONNX call per 50 Hz
+control step serves all of them; each env has its own MjModel copy (factors edit it).
+Per control step and env:
+  1. factors whose onset has come are applied (velocity kicks, geometry, dynamics);
+  2. proprioception is read, corrupted by active factors, and turned into the policy input;
+  3. the batched policy acts; the PD target enters a latency queue (system delay);
+  4. 4 physics substeps of 5 ms; after each, the sensors (contact, torque) and cfrc_int are
+     kept so that the step records per-substep peaks, and impact is checked at sim-step
+     resolution;
+  5. the step's frame is written into the env's buffers.
+
+Speed. MuJoCo's step is the one per-env cost that cannot be shared, so the rest runs once
+per control step over all running envs (`_observe_batch`, `_act_and_step_batch`,
+`_record_peaks_batch`): the envs' frame buffers, substep sensor/cfrc buffers, commands,
+factor flags and last actions are rows of arrays owned by the batch (`_Batch`), so a
+column is written for all envs by one indexed assignment, and per-substep peaks are
+vectorised over envs and substeps. The per-env methods (`_Env.observe`,
+`_Env.act_and_step`) run the same batch code on a batch of one, so both paths perform the
+same floating-point operations in the same order (the batched reductions reproduce
+np.linalg.norm's summation order; frames are bit-identical to a per-env loop).
+While an env's model equals the pristine one (no model-editing factor has acted, and
+nobody outside the simulator has touched `env.model`), it is stepped on one pristine model
+shared by the batch: same numbers, but one model's memory in the CPU caches instead of one
+per env.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import mujoco
+import numpy as np
+
+from falldata.contracts.attitude import roll_pitch_gravity
+from falldata.sim.config import GenerateConfig
+from falldata.sim.episode import EpisodeSpec, episode_rngs, max_episode_steps
+from falldata.sim.factors import FACTOR_NAMES, EnvContext, FailureFactor, Proprioception, make_factor
+from falldata.sim.falls import FallConfirmer, pelvis_tilt_rad
+from falldata.sim.columns import PHYSICS_STATE_SPEC, Feature, step_buffers
+from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy, build_observation
+from falldata.sim.robot import SIM_DT_S, SUBSTEPS, RobotModel
+
+#: Model fields that factors may change; restored from the pristine model before each episode.
+MUTABLE_MODEL_FIELDS = (
+    "actuator_gainprm", "actuator_biasprm", "body_ipos", "geom_pos", "geom_size", "geom_quat",
+    "geom_aabb", "geom_rbound", "geom_contype", "geom_conaffinity", "hfield_data", "geom_friction",
+)
+
+_BADQACC = mujoco.mjtWarning.mjWARN_BADQACC
+
+
+@dataclass
+class EpisodeResult:
+    spec: EpisodeSpec
+    frames: dict[str, np.ndarray]          # feature name -> [length, *shape]
+    length: int
+    fell: bool
+    impact_time_s: float | None            # from episode start, sim-step resolution
+    impact_sim_step: int | None
+    impact_body: str | None
+    impact_geom: str | None
+    valid: bool
+    invalid_reason: str | None
+    factor_onsets_s: dict[str, float | None]
+    realized: dict[str, Any] = field(default_factory=dict)
+    #: Every non-foot contact with the world (falls.ContactEvent.to_json), the fall's own last.
+    contact_events: list[dict] = field(default_factory=list)
+
+    @property
+    def outcome(self) -> str:
+        """"fall", "recovered_contact" (non-foot contacts, no fall), "recovered" or "invalid"."""
+        if not self.valid:
+            return "invalid"
+        if self.fell:
+            return "fall"
+        return "recovered_contact" if self.contact_events else "recovered"
+
+    @property
+    def duration_s(self) -> float:
+        return self.length * CONTROL_DT_S
+
+    def factor_records(self) -> list[dict]:
+        """Per factor of the spec: its sampled params, planned and actual onset, realised values
+        (the dataset's `factors_json`; falldata.sim.restore rebuilds the model edits from it)."""
+        return [
+            {
+                "name": d.name,
+                "params": d.params,
+                "planned_onset_s": d.onset_s,
+                "onset_s": self.factor_onsets_s.get(d.name),
+                "realized": self.realized.get(d.name),
+            }
+            for d in self.spec.factors
+        ]
+
+
+def reset_pose(robot: RobotModel, model: mujoco.MjModel, data: mujoco.MjData, default_joint_pos, height_m, yaw_rad):
+    """Default standing pose at `height_m`, heading `yaw_rad`, at rest."""
+    mujoco.mj_resetData(model, data)
+    data.qpos[0:3] = (0.0, 0.0, height_m)
+    data.qpos[3:7] = (np.cos(yaw_rad / 2), 0.0, 0.0, np.sin(yaw_rad / 2))
+    data.qpos[robot.qpos_adr] = default_joint_pos
+    data.ctrl[:] = default_joint_pos
+    mujoco.mj_forward(model, data)
+
+
+def _overrides(factor: FailureFactor, hook: str) -> bool:
+    """Whether `factor` replaces the base class's no-op `hook`."""
+    return getattr(type(factor), hook) is not getattr(FailureFactor, hook)
+
+
+def _index(adr) -> slice | np.ndarray:
+    """A slice for evenly spaced increasing addresses (a view instead of a gather), else the array."""
+    adr = np.asarray(adr, dtype=np.int64)
+    if adr.ndim != 1 or len(adr) == 0:
+        return adr
+    step = int(adr[1] - adr[0]) if len(adr) > 1 else 1
+    if step > 0 and np.all(np.diff(adr) == step):
+        return slice(int(adr[0]), int(adr[-1]) + 1, step)
+    return adr
+
+
+def _norm3(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """|(x, y, z)| elementwise, bit for bit what np.linalg.norm(..., axis=-1) gives for a last axis of 3."""
+    out = x * x
+    out += y * y
+    out += z * z
+    return np.sqrt(out, out=out)
+
+
+class _Batch:
+    """Storage shared by lockstep envs: one row per slot, so per-step work runs once for all."""
+
+    def __init__(self, robot: RobotModel, features: dict[str, Feature], max_steps: int, n_slots: int):
+        model = robot.model
+        self.robot = robot
+        self.buffers = {name: np.zeros((n_slots, max_steps, *f.shape), dtype=f.dtype) for name, f in features.items()}
+        self.sensor = np.zeros((n_slots, SUBSTEPS, model.nsensordata))
+        self.cfrc = np.zeros((n_slots, SUBSTEPS, model.nbody, 6))
+        self.qpos = np.zeros((n_slots, model.nq))
+        self.qvel = np.zeros((n_slots, model.nv))
+        self.command = np.zeros((n_slots, 3))                      # idle slots stand still
+        self.factor_active = np.zeros((n_slots, len(FACTOR_NAMES)), dtype=bool)
+        self.last_action = np.zeros((n_slots, robot.n_joints), dtype=np.float32)
+        self.default_joint_pos = np.zeros((n_slots, robot.n_joints))
+        self.ctrl = np.zeros((n_slots, model.nu))
+        # Index maps into the state and the [slot, substep, sensordata] buffer (slices where
+        # the addresses are evenly spaced, so that the batch reads views, not gathers).
+        self.qpos_adr = _index(robot.qpos_adr)
+        self.dof_adr = _index(robot.dof_adr)
+        self.torque_adr = _index(robot.actuator_torque_adr)
+        self.limit_adr = _index(robot.limit_torque_adr)
+        self.protected_part = [int(p) for p in robot.protected_contact_part]
+        self.n_parts = len(robot.protected_names)
+        self.body_ids = _index(robot.body_ids)
+        # Bodies' and protected geoms' contact forces: one strided view per component when
+        # the sensors are laid out regularly (they are: found, fx, fy, fz per sensor).
+        self.n_bodies = len(robot.body_ids)
+        self.contact_force_adr = [
+            _index(np.concatenate([robot.body_contact_adr[:, c], robot.protected_contact_adr[:, c]])) for c in (1, 2, 3)
+        ]
+        # Pristine model that envs step on while their own copy equals it (see `_Env.start`).
+        self.step_model = copy.deepcopy(model) if n_slots > 1 else None
+
+
+class _Env:
+    """One batch slot: its own model copy, data, and the episode it is running.
+
+    Created alone (no `batch`), an env owns a batch of one slot.
+    """
+
+    def __init__(self, robot: RobotModel, config: GenerateConfig, features, max_steps: int,
+                 batch: _Batch | None = None, slot: int = 0):
+        if batch is None:
+            batch, slot = _Batch(robot, features, max_steps, 1), 0
+        self.robot = robot
+        self.config = config
+        self.batch, self.slot = batch, slot
+        self._model = copy.deepcopy(robot.model)
+        self._model_exposed = False                # `model` was handed out: always step on it
+        self._step_model = self._model
+        self.data = mujoco.MjData(self._model)
+        self.pristine = {name: getattr(robot.model, name).copy() for name in MUTABLE_MODEL_FIELDS}
+        self.buffers = {name: buf[slot] for name, buf in batch.buffers.items()}
+        self.max_steps = max_steps
+        self.sensor_buf = batch.sensor[slot]            # [SUBSTEPS, nsensordata]
+        self.cfrc_buf = batch.cfrc[slot]                # [SUBSTEPS, nbody, 6]
+        foot = set(robot.foot_body_ids.tolist())
+        self.nonfoot_rows = np.array([i for i, b in enumerate(robot.body_ids) if b not in foot])
+        self.nonfoot_found_adr = robot.body_contact_adr[self.nonfoot_rows, 0]
+        self.nonfoot_force_adr = robot.body_contact_adr[self.nonfoot_rows, 1:4]   # [n, 3]
+        # Live views of MjData (its arrays never move) and of this slot's substep rows.
+        d = self.data
+        self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
+        self._sensordata, self._cfrc_int = d.sensordata, d.cfrc_int
+        self._substep_rows = tuple((self.sensor_buf[s], self.cfrc_buf[s]) for s in range(SUBSTEPS))
+        self._badqacc = d.warning[_BADQACC]
+        self.command = batch.command[slot]
+        self.last_action = batch.last_action[slot]
+        self.spec: EpisodeSpec | None = None
+        self.done = False
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        """This env's own model copy (factors edit it). Once read from outside, the env always
+        steps on it, so that edits made through it take effect. (Factors reach it as `ctx.model`;
+        what they change in `on_onset` is seen by comparing MUTABLE_MODEL_FIELDS with the pristine
+        values, so factors must change nothing else: those fields are all that `start` restores.)"""
+        self._model_exposed = True
+        self._step_model = self._model
+        return self._model
+
+    @model.setter
+    def model(self, value: mujoco.MjModel) -> None:
+        self._model = self._step_model = value
+        self._model_exposed = True
+
+    def _model_is_pristine(self) -> bool:
+        return all(np.array_equal(getattr(self._model, name), value) for name, value in self.pristine.items())
+
+    # -- episode lifecycle -------------------------------------------------------------
+    def start(self, spec: EpisodeSpec, default_joint_pos: np.ndarray) -> None:
+        model = self._model
+        for name, value in self.pristine.items():
+            getattr(model, name)[:] = value
+        # Factors change only MUTABLE_MODEL_FIELDS (restored above), so the model now equals
+        # the batch's pristine one: step on that until a factor edits this copy.
+        shared = self.batch.step_model
+        self._step_model = shared if shared is not None and not self._model_exposed else model
+        self.spec = spec
+        _, self.rng = episode_rngs(spec.seed, spec.episode_index)
+        reset_pose(self.robot, model, self.data, default_joint_pos,
+                   self.config.episode.initial_height_m, spec.initial_yaw_rad)
+        self.default_joint_pos = default_joint_pos
+        self.batch.default_joint_pos[self.slot] = default_joint_pos
+        self.command[:] = spec.command_at(0.0)
+        self._command_varies = bool(np.isfinite(spec.command_period_s))
+        self.ctx = EnvContext(self.robot, model, self.data, self.rng, self.command)
+        self.factors = [(make_factor(d.name, self.config), d) for d in spec.factors]
+        self.onset_done = {d.name: None for d in spec.factors}
+        self._awaiting = list(self.factors)            # onset not yet applied, in spec order
+        self._corrupting: list = []                    # active factors that corrupt proprioception
+        self._delaying: list = []                      # active factors with an action latency
+        self._ending: list = []                        # (end time s, factor, draw) of timed factors
+        self.batch.factor_active[self.slot] = False    # only this episode's factors set flags
+        self.realized: dict[str, Any] = {}
+        self.step = 0
+        self.sim_step = 0
+        self.last_action[:] = 0.0
+        self.pending: deque[tuple[int, np.ndarray]] = deque()
+        self.impact_sim_step = None                    # T of a confirmed fall
+        self.impact_body = self.impact_geom = None
+        self.falls = FallConfirmer(self.config.fall)
+        self._watch_contact = True                     # no window open and no fall confirmed
+        self.invalid_reason = None
+        self.badqacc_start = self._badqacc.number
+        ep = self.config.episode
+        onsets = [draw.onset_s for _, draw in self.factors] or [spec.warmup_s]
+        self._recovered_at_s = max(onsets) + ep.slip_wait_s * any(
+            d.name == "foot_slip" for d in spec.factors) + ep.recovery_window_s
+        self.done = False
+
+    @property
+    def time_s(self) -> float:
+        return self.step * CONTROL_DT_S
+
+    def active_factors(self):
+        return [(f, d) for f, d in self.factors if self.onset_done[d.name] is not None]
+
+    @property
+    def has_factor_events(self) -> bool:
+        """Whether a factor's onset or end is still to come."""
+        return bool(self._awaiting or self._ending)
+
+    # -- per control step ----------------------------------------------------------------
+    def apply_onsets(self) -> None:
+        """Apply the factors whose onset has come, and end the timed ones whose window is over.
+
+        Onsets wait while a contact's confirmation window is open and never come after a
+        fall (they would perturb a robot on the ground); ends always happen on time.
+        """
+        t, changed = self.time_s, False
+        for end_s, factor, draw in list(self._ending):
+            if t >= end_s - 1e-9:
+                factor.on_end(self.ctx, draw.params)
+                self._ending.remove((end_s, factor, draw))
+                changed = True
+        if not self._watch_contact:
+            if changed:
+                mujoco.mj_forward(self._model, self.data)
+            return
+        for factor, draw in list(self._awaiting):
+            if t < draw.onset_s:
+                continue
+            waited_too_long = t >= draw.onset_s + self.config.episode.slip_wait_s
+            if factor.ready(self.ctx, draw.params) or waited_too_long:
+                realized = factor.on_onset(self.ctx, draw.params)
+                if realized:
+                    self.realized[draw.name] = realized
+                self.onset_done[draw.name] = t
+                self._awaiting.remove((factor, draw))
+                self.batch.factor_active[self.slot, factor.index] = True
+                if _overrides(factor, "corrupt_proprioception"):
+                    self._corrupting.append((factor, draw))
+                if _overrides(factor, "action_latency_s"):
+                    self._delaying.append((factor, draw))
+                duration_s = factor.duration_s(draw.params)
+                if duration_s is not None:
+                    self._ending.append((t + duration_s, factor, draw))
+                changed = True
+        if changed:
+            if self._step_model is not self._model and not self._model_is_pristine():
+                self._step_model = self._model          # a factor edited the model (geometry, dynamics)
+            # A kick or new geometry changes the state: recompute derived quantities and sensors.
+            mujoco.mj_forward(self._model, self.data)
+
+    def observe(self, phase: np.ndarray, out: np.ndarray) -> None:
+        """Record the true state of this step and write the policy input into `out`."""
+        _observe_batch([self], np.array([self.slot]), np.asarray(phase)[None], np.asarray(out)[None])
+
+    def act_and_step(self, action: np.ndarray, action_scale: float) -> None:
+        """Queue the PD target, run the 4 substeps, record peaks, check impact and validity."""
+        _act_and_step_batch([self], np.array([self.slot]), np.asarray(action)[None], action_scale)
+
+    def _queue_and_step(self, target: np.ndarray) -> None:
+        """Queue `target` behind the active latency, then run the substeps, keeping sensors."""
+        latency = max((f.action_latency_s(dr.params) for f, dr in self._delaying), default=0.0)
+        pending, d, m = self.pending, self.data, self._step_model
+        sim_step = self.sim_step
+        pending.append((sim_step + int(round(latency / SIM_DT_S)), target))
+        sensordata, cfrc_int, ctrl, found = self._sensordata, self._cfrc_int, self._ctrl, self.nonfoot_found_adr
+        step, count_nonzero = mujoco.mj_step, np.count_nonzero
+        for sensor_row, cfrc_row in self._substep_rows:
+            while pending and pending[0][0] <= sim_step:
+                ctrl[:] = pending.popleft()[1]
+            step(m, d)
+            sensor_row[:] = sensordata
+            cfrc_row[:] = cfrc_int
+            if self._watch_contact and count_nonzero(sensordata[found]):
+                self.sim_step = sim_step
+                self._open_contact()
+            sim_step += 1
+        self.sim_step = sim_step
+
+    def _open_contact(self) -> None:
+        """Open a confirmation window for the first non-foot body (and geom) touching the world now."""
+        robot, d = self.robot, self.data
+        rows = self.nonfoot_rows[d.sensordata[self.nonfoot_found_adr] > 0]
+        forces = np.linalg.norm(d.sensordata[robot.body_contact_adr[rows, 1:4]], axis=1)
+        row = int(rows[int(np.argmax(forces))])
+        geom = self._ground_geom_of(int(robot.body_ids[row]))
+        self.falls.open(self.sim_step, SIM_DT_S, robot.body_names[row], geom)
+        self._watch_contact = False
+
+    def _ground_geom_of(self, body_id: int) -> str | None:
+        """Name of the first geom of `body_id` in contact with a world geom now (None if none)."""
+        d, bodyid = self.data, self._model.geom_bodyid
+        for g1, g2 in zip(d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]):
+            for mine, other in ((int(g1), int(g2)), (int(g2), int(g1))):
+                if bodyid[mine] == body_id and bodyid[other] == 0:
+                    return self.robot.geom_names[mine] or f"geom_{mine}"
+        return None
+
+    def _update_fall(self) -> None:
+        """Feed the open confirmation window with this control step's end state."""
+        d, sensor = self.data, self.sensor_buf
+        found = self.nonfoot_found_adr
+        in_contact = bool(np.count_nonzero(d.sensordata[found]))
+        force_n = float(np.sqrt((sensor[:, self.nonfoot_force_adr] ** 2).sum(axis=2)).max())
+        verdict = self.falls.update(self.time_s, float(d.qpos[2]), pelvis_tilt_rad(d.qpos[3:7]), in_contact, force_n)
+        if verdict == "fall":
+            fall = self.falls.fall
+            self.impact_sim_step, self.impact_body, self.impact_geom = fall.sim_step, fall.body, fall.geom
+        elif verdict == "recovered":
+            self._watch_contact = True
+
+    def _finish_step(self, finite: bool) -> None:
+        """Advance to the next control step: command, end of episode (`finite`: qpos/qvel are)."""
+        self.step += 1
+        if self._command_varies:
+            self.command[:] = self.spec.command_at(self.time_s)
+        if self.falls.is_open and finite:
+            self._update_fall()
+        self._check_end(finite)
+
+    def _check_end(self, finite: bool | None = None) -> None:
+        if finite is None:
+            d = self.data
+            finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
+        if not finite:
+            self.invalid_reason = "non-finite state"
+        elif self._badqacc.number > self.badqacc_start:
+            self.invalid_reason = "MuJoCo bad qacc warning (simulation diverged)"
+        time_s = self.step * CONTROL_DT_S
+        if self.invalid_reason is not None:
+            done = True
+        elif self.impact_sim_step is not None:
+            done = time_s >= self.impact_sim_step * SIM_DT_S + self.config.episode.post_impact_s - 1e-9
+        else:
+            done = time_s >= self._recovered_at_s and not self.falls.is_open
+        self.done = done or self.step >= self.max_steps
+
+    def result(self) -> EpisodeResult:
+        n = self.step
+        self.falls.close_unresolved()
+        fell = self.impact_sim_step is not None and self.invalid_reason is None
+        return EpisodeResult(
+            spec=self.spec,
+            frames={name: buf[:n].copy() for name, buf in self.buffers.items()},
+            length=n,
+            fell=fell,
+            impact_time_s=self.impact_sim_step * SIM_DT_S if self.impact_sim_step is not None else None,
+            impact_sim_step=self.impact_sim_step,
+            impact_body=self.impact_body,
+            impact_geom=self.impact_geom,
+            valid=self.invalid_reason is None,
+            invalid_reason=self.invalid_reason,
+            factor_onsets_s=dict(self.onset_done),
+            realized=self.realized,
+            contact_events=[event.to_json() for event in self.falls.events],
+        )
+
+
+# -- batched per-step work: envs of one _Batch; `sel` indexes their slots, in envs order ----------
+def _observe_batch(envs: Sequence[_Env], sel, phase: np.ndarray, out: np.ndarray) -> None:
+    """Record the true state of this step for `envs` and write their policy inputs into `out`.
+
+    `phase` [n, 2] and `out` [n, OBS_DIM] are in the order of `envs`.
+    """
+    batch = envs[0].batch
+    B = batch.buffers
+    steps = np.array([env.step for env in envs])
+    rows = (sel, steps) if isinstance(sel, np.ndarray) else (np.arange(len(envs)), steps)
+    state = B["physics_state"]
+    Q, V = batch.qpos, batch.qvel
+    for env, k in zip(envs, steps.tolist()):
+        slot = env.slot
+        Q[slot] = env._qpos
+        V[slot] = env._qvel
+        mujoco.mj_getState(env._model, env.data, state[slot, k], PHYSICS_STATE_SPEC)
+    qpos, qvel = Q[sel], V[sel]
+    quat = qpos[:, 3:7]
+    roll_pitch_, gravity = roll_pitch_gravity(quat)
+    joint_pos = qpos[:, batch.qpos_adr]
+    joint_vel = qvel[:, batch.dof_adr]
+    base_ang_vel = qvel[:, 3:6]
+    command = batch.command[sel]
+    B["timestamp"][rows] = steps * CONTROL_DT_S
+    B["observation.state"][rows] = joint_pos
+    B["observation.joint_vel"][rows] = joint_vel
+    B["observation.pelvis_roll_pitch"][rows] = roll_pitch_
+    B["observation.base_ang_vel"][rows] = base_ang_vel
+    B["observation.projected_gravity"][rows] = gravity
+    B["privileged.root_pos"][rows] = qpos[:, 0:3]
+    B["privileged.root_quat"][rows] = quat
+    B["privileged.root_lin_vel"][rows] = qvel[:, 0:3]
+    B["command"][rows] = command
+    B["factor_active"][rows] = batch.factor_active[sel]
+    # What the policy sees: the true state, corrupted by active factors (rows are copies of Q/V).
+    for row, env in enumerate(envs):
+        if env._corrupting:
+            seen = Proprioception(
+                base_ang_vel=base_ang_vel[row].copy(), projected_gravity=gravity[row].copy(),
+                joint_pos=joint_pos[row].copy(), joint_vel=joint_vel[row].copy(),
+            )
+            for factor, draw in env._corrupting:
+                factor.corrupt_proprioception(env.ctx, draw.params, seen)
+            base_ang_vel[row], gravity[row] = seen.base_ang_vel, seen.projected_gravity
+            joint_pos[row], joint_vel[row] = seen.joint_pos, seen.joint_vel
+    build_observation(out, batch.last_action[sel], base_ang_vel, command, phase,
+                      joint_pos - batch.default_joint_pos[sel], joint_vel, gravity)
+    B["observation.policy_input"][rows] = out
+
+
+def _act_and_step_batch(envs: Sequence[_Env], sel, actions: np.ndarray, action_scale: float) -> None:
+    """Queue each env's PD target, run its substeps; then record peaks and check the episodes' ends."""
+    batch = envs[0].batch
+    B = batch.buffers
+    steps = np.array([env.step for env in envs])
+    rows = (sel, steps) if isinstance(sel, np.ndarray) else (np.arange(len(envs)), steps)
+    actions = np.clip(actions, -ACTION_CLIP, ACTION_CLIP)
+    batch.last_action[sel] = actions
+    B["action"][rows] = actions
+    targets = batch.default_joint_pos[sel] + action_scale * actions
+    Q, V, C = batch.qpos, batch.qvel, batch.ctrl
+    for env, target in zip(envs, targets):
+        env._queue_and_step(target)
+        slot = env.slot
+        Q[slot] = env._qpos
+        V[slot] = env._qvel
+        C[slot] = env._ctrl
+    B["pd_target"][rows] = C[sel]
+    _record_peaks_batch(batch, sel, rows)
+    finite = (np.isfinite(Q[sel]).all(axis=1) & np.isfinite(V[sel]).all(axis=1)).tolist()
+    for env, ok in zip(envs, finite):
+        env._finish_step(ok)
+
+
+def _record_peaks_batch(batch: _Batch, sel, rows) -> None:
+    """Per-substep peaks of this step, from the [slot, substep, ...] sensor and cfrc buffers."""
+    B = batch.buffers
+    s = batch.sensor[sel]                                               # [n, sub, nsensordata]
+    B["peak.joint_torque_nm"][rows] = np.abs(s[:, :, batch.torque_adr]).max(axis=1)
+    B["peak.joint_limit_torque_nm"][rows] = np.abs(s[:, :, batch.limit_adr]).max(axis=1)
+    components = [s[:, :, adr] for adr in batch.contact_force_adr]     # 3 x [n, sub, body + protected geom]
+    force = _norm3(*components)
+    force_peak = force.max(axis=1)
+    B["peak.contact_force_n"][rows] = force_peak[:, :batch.n_bodies]
+    cfrc = batch.cfrc[sel][:, :, batch.body_ids]                        # [n, sub, body, 6]
+    B["peak.joint_reaction_force_n"][rows] = _norm3(cfrc[..., 3], cfrc[..., 4], cfrc[..., 5]).max(axis=1)
+    protected = force_peak[:, batch.n_bodies:]                          # [n, geom]
+    if batch.protected_part == list(range(batch.n_parts)):
+        per_part = np.maximum(protected, 0.0)
+    else:
+        per_part = np.zeros((protected.shape[0], batch.n_parts))
+        for geom, part in enumerate(batch.protected_part):
+            np.maximum(per_part[:, part], protected[:, geom], out=per_part[:, part])
+    B["peak.protected_contact_force_n"][rows] = per_part
+    # J_step (falldata.damage.metrics): |vector sum of the ground forces on all bodies| * dt, the largest
+    # of the step's substeps. The contact sensors' net forces are world-frame vectors
+    # (reduce = netforce), so the bodies' forces add up to the total ground reaction.
+    total = _norm3(*(c[:, :, :batch.n_bodies].sum(axis=2) for c in components))   # [n, sub]
+    B["peak.ground_impulse_ns"][rows] = (total.max(axis=1) * SIM_DT_S)[:, None]
+
+
+class FallSimulator:
+    """Runs episode specs on `n_envs` lockstep envs sharing one batched policy."""
+
+    def __init__(self, robot: RobotModel, policy: NominalPolicy, config: GenerateConfig, n_envs: int = 16):
+        self.robot, self.policy, self.config = robot, policy, config
+        features = step_buffers(robot)
+        self.max_steps = max_episode_steps(config, CONTROL_DT_S)
+        self.batch = _Batch(robot, features, self.max_steps, n_envs)
+        self.envs = [_Env(robot, config, features, self.max_steps, self.batch, slot) for slot in range(n_envs)]
+        self.phase = GaitPhase(n_envs)
+        self.obs = np.zeros((n_envs, OBS_DIM), dtype=np.float32)
+        self.default_joint_pos = policy.contract.default_joint_pos
+
+    def run(self, specs: Sequence[EpisodeSpec], on_episode=None) -> list[EpisodeResult]:
+        queue = deque(specs)
+        results: dict[int, EpisodeResult] = {}
+        running: dict[int, _Env] = {}
+        action_scale = self.policy.contract.action_scale
+
+        def refill(slot: int) -> None:
+            if queue:
+                env = self.envs[slot]
+                env.start(queue.popleft(), self.default_joint_pos)
+                self.phase.reset([slot])
+                running[slot] = env
+
+        for slot in range(len(self.envs)):
+            refill(slot)
+        slots: list[int] = []
+        all_slots = list(range(len(self.envs)))
+        while running:
+            if len(slots) != len(running) or any(s not in running for s in slots):
+                slots = sorted(running)
+                envs = [running[s] for s in slots]
+                # All slots running: index the batch arrays with a slice (views, no gathers).
+                sel = slice(None) if slots == all_slots else np.array(slots)
+                obs = self.obs if slots == all_slots else np.zeros((len(slots), OBS_DIM), dtype=np.float32)
+            for env in envs:
+                if env.has_factor_events:
+                    env.apply_onsets()
+            _observe_batch(envs, sel, self.phase.phase[sel], obs)
+            if obs is not self.obs:
+                self.obs[sel] = obs
+            actions = self.policy.act(obs)
+            _act_and_step_batch(envs, sel, actions, action_scale)
+            self.phase.advance(self.batch.command)
+            for env in envs:
+                if env.done:
+                    result = env.result()
+                    results[result.spec.episode_index] = result
+                    del running[env.slot]
+                    if on_episode is not None:
+                        on_episode(result)
+                    refill(env.slot)
+        return [results[s.episode_index] for s in specs]

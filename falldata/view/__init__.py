@@ -1,0 +1,1 @@
+"""Stage "view": an episode in Rerun (`viewer`), and the dataset's HTML report (`report`)."""
