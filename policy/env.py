@@ -10,7 +10,7 @@ applies the same bound when deployed). Then 4 sim steps of 5 ms with the robot's
 (200 Hz): the nominal gains, except damping mode's kd = 10 on the legs and waist
 (EnvConfig.leg_waist_kd_nms_per_rad; the exported ONNX carries the gains), times the
 domain randomisation's scales and, for a state of an episode with dynamics mismatch, that
-mismatch's stiffness/damping scales (as falldata.protect.controllers.rollout_protective_episode does).
+mismatch's stiffness/damping scales (as falldata.protect.rollout.rollout_protective_episode does).
 Episodes are the paper's fixed 40 control steps from an init state; the episode end is
 terminal (the fall is over: no bootstrap). Envs are stepped in a Python loop, split over
 `threads` worker threads (mj_step releases the GIL).

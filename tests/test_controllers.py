@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from falldata.protect.controllers import (
-    BASELINES, DAMPING_KD_NMS_PER_RAD, DAMPING_KP_NM_PER_RAD, G1_JOINT_VELOCITY_LIMIT_RAD_S, DampingController, DefaultPoseController, NominalController, OnnxController, bound_targets, default_joint_pos, default_pose, joint_velocity_limits, make_baseline, rollout_protective_episode,
+    BASELINES, DAMPING_KD_NMS_PER_RAD, DAMPING_KP_NM_PER_RAD, G1_JOINT_VELOCITY_LIMIT_RAD_S, DampingController, DefaultPoseController, NominalController, OnnxController, bound_targets, default_joint_pos, default_pose, joint_velocity_limits, make_baseline,
 )
+from falldata.protect.rollout import rollout_protective_episode
 from falldata.contracts.protective import PROTECTIVE_HISTORY, PROTECTIVE_OBS_DIM
 from falldata.sim.pd import GainScale, PdCommand, actuator_ids, apply_pd_command, nominal_gains
 from falldata.damage.metrics import DamageAccumulator, DamageLayout, format_table, summarise

@@ -15,7 +15,8 @@ from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.protect.eval_damage import eval_damage
 from falldata.sim.columns import PHYSICS_STATE_SPEC
-from falldata.protect.controllers import DefaultPoseController, rollout_protective_episode
+from falldata.protect.controllers import DefaultPoseController
+from falldata.protect.rollout import rollout_protective_episode
 from falldata.sim.pd import GainScale, actuator_ids, nominal_gains
 from falldata.protect.init_states import (
     REJECT_PENETRATION, REJECT_SELF_COLLISION, Candidate, ValidityConfig, open_init_states, rejection_reason,

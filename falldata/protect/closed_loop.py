@@ -22,32 +22,33 @@ switch: the protective controller's gains are multiplied by its stiffness/dampin
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
-from falldata.sim.config import GenerateConfig
-from falldata.protect.controllers import BASELINES, OnnxController, make_baseline
-from falldata.sim.pd import GainScale, actuator_ids, apply_pd_gains
+from falldata.contracts.predictor import StreamingPredictor
+from falldata.contracts.protective import frames_from_recording
+from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy
 from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH, STATS_PATH, TASKS_PATH, atomic_write_json
 from falldata.dataset.manifest import aggregate_stats, falldata_json, info_json, tasks_parquet
 from falldata.dataset.reader import open_dataset
 from falldata.dataset.storage import Storage
 from falldata.dataset.writer import write_shard
-from falldata.sim.episode import max_episode_steps, sample_episode
 from falldata.errors import FalldataError
-from falldata.protect.eval_damage import check_controller_name, eval_damage
-from falldata.sim.factors.cooccurrence import table_from_json
-from falldata.sim.columns import Feature, frame_features
 from falldata.generate import generate_dataset
+from falldata.protect.controllers import check_controller_name, make_controller
+from falldata.protect.eval_damage import eval_damage
 from falldata.protect.init_states import Candidate, write_init_set
-from falldata.contracts.predictor import StreamingPredictor
-from falldata.contracts.protective import frames_from_recording
-from falldata.contracts.walking import CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy
-from falldata.sim.robot import build_robot
-from falldata.sim.simulator import _Env
+from falldata.sim.columns import Feature, frame_features
+from falldata.sim.config import GenerateConfig
+from falldata.sim.executors import InlineExecutor, ProcessExecutor, WorkerSetup, shard_episode_ids
+from falldata.sim.pd import GainScale, actuator_ids, apply_pd_gains
+from falldata.sim.robot import RobotModel, build_robot
+from falldata.sim.simulator import EpisodeResult, SimEnv
 
 PROTECT_FEATURES = {
     "protect.fall_prob": Feature("float32", (1,), None, "1", "streaming predictor's P(falling) at this step"),
@@ -55,58 +56,109 @@ PROTECT_FEATURES = {
 }
 
 
-def _controller(name: str):
-    return make_baseline(name) if name in BASELINES else OnnxController(name)
-
-
-def mismatch_scale_now(env: _Env) -> GainScale:
+def mismatch_scale_now(env: SimEnv) -> GainScale:
     """The gain scales of the dynamics mismatches whose onset has come in `env`'s episode."""
     return GainScale.of_mismatches(d.params for _, d in env.active_factors() if d.name == "dynamics_mismatch")
 
 
 @dataclass
-class ProtectedEpisode:
-    result: object
-    engage_step: int | None
+class _Watch:
+    """One env's episode under protection: the predictor's stream and, after the switch, the controller."""
+
+    hidden: np.ndarray
+    probs: list
+    active: list
+    controller: object = None
 
 
-def run_protected_episode(env: _Env, spec, policy: NominalPolicy, predictor: StreamingPredictor,
-                          controller_name: str, threshold: float) -> ProtectedEpisode:
-    """One episode with the predictor watching and the protective controller on standby."""
-    robot, contract = env.robot, policy.contract
-    env.start(spec, contract.default_joint_pos)
-    phase = GaitPhase(1)
-    obs = np.zeros((1, OBS_DIM), dtype=np.float32)
-    hidden = predictor.initial_hidden()
-    probs, active = [], []
-    controller, engage_step, ids = None, None, None
-    while not env.done:
-        if env.has_factor_events:
-            env.apply_onsets()
-        env.observe(phase.phase[0], obs[0])
-        k = env.step
-        columns = {s["column"]: env.buffers[s["column"]][k: k + 1] for s in predictor.sources}
-        prob, hidden = predictor.step(predictor.features(columns)[0], hidden)
-        probs.append(prob)
-        if controller is None and prob >= threshold:
-            controller, engage_step = _controller(controller_name), k
-            ids = actuator_ids(robot, env.model)
-            controller.reset(env.model, env.data, robot)
-        if controller is not None:
-            command = controller.targets_and_gains(env.model, env.data, robot)
-            # Gains now, times the mismatch's scales (the controller's own would drop them);
-            # the target goes through the env's action path (and its latency queue).
-            apply_pd_gains(env.model, ids, mismatch_scale_now(env).apply(command))
-            action = (command.target_rad - contract.default_joint_pos) / contract.action_scale
-        else:
-            action = policy.act(obs)[0]
-        active.append(controller is not None)
-        env.act_and_step(action, contract.action_scale)
-        phase.advance(env.command[None])
-    result = env.result()
-    result.frames["protect.fall_prob"] = np.asarray(probs, dtype=np.float32)
-    result.frames["protect.active"] = np.asarray(active, dtype=bool)
-    return ProtectedEpisode(result, engage_step)
+class ProtectionHook:
+    """falldata.sim.simulator.ActionHook: predictor on every step, protective controller from the first alarm."""
+
+    def __init__(self, predictor: StreamingPredictor, controller_name: str, threshold: float,
+                 robot: RobotModel, policy: NominalPolicy):
+        self.predictor, self.controller_name, self.threshold = predictor, controller_name, threshold
+        self.robot, self.contract = robot, policy.contract
+        self.watch: dict[int, _Watch] = {}
+
+    def start(self, env: SimEnv) -> None:
+        self.watch[env.slot] = _Watch(self.predictor.initial_hidden(), [], [])
+
+    def override(self, envs: Sequence[SimEnv], actions: np.ndarray) -> dict[int, np.ndarray]:
+        predictor, robot, contract = self.predictor, self.robot, self.contract
+        replaced = {}
+        for row, env in enumerate(envs):
+            watch, k = self.watch[env.slot], env.step
+            columns = {c: env.buffers[c][k: k + 1] for c in predictor.columns}
+            prob, watch.hidden = predictor.step(predictor.features(columns), watch.hidden)
+            prob = float(prob[0])
+            watch.probs.append(prob)
+            if watch.controller is None and prob >= self.threshold:
+                watch.controller = make_controller(self.controller_name)
+                watch.ids = actuator_ids(robot, env.model)
+                watch.controller.reset(env.model, env.data, robot)
+            watch.active.append(watch.controller is not None)
+            if watch.controller is not None:
+                command = watch.controller.targets_and_gains(env.model, env.data, robot)
+                # Gains now, times the mismatch's scales (the controller's own would drop them);
+                # the target goes through the env's action path (and its latency queue).
+                apply_pd_gains(env.model, watch.ids, mismatch_scale_now(env).apply(command))
+                replaced[row] = (command.target_rad - contract.default_joint_pos) / contract.action_scale
+        return replaced
+
+    def finish(self, env: SimEnv, result: EpisodeResult) -> None:
+        watch = self.watch.pop(env.slot)
+        result.frames["protect.fall_prob"] = np.asarray(watch.probs, dtype=np.float32)
+        result.frames["protect.active"] = np.asarray(watch.active, dtype=bool)
+
+
+@dataclass(frozen=True)
+class Protection:
+    """What a worker needs to build its ProtectionHook (picklable; WorkerSetup.action_hook)."""
+
+    predictor_run: str
+    controller: str
+    threshold: float
+
+    def build(self, robot: RobotModel, policy: NominalPolicy) -> ProtectionHook:
+        return ProtectionHook(StreamingPredictor(self.predictor_run), self.controller, self.threshold, robot, policy)
+
+
+def engage_step(result: EpisodeResult) -> int | None:
+    """The step at which protection switched on in a protected episode (None: never)."""
+    active = result.frames["protect.active"]
+    return int(np.argmax(active)) if active.any() else None
+
+
+def simulate_protected(config: GenerateConfig, policy: str, protection: Protection, episodes: int,
+                       workers: int) -> list[EpisodeResult]:
+    """Episodes 0..episodes-1 of `config` under `protection`, in episode order."""
+    setup = WorkerSetup(policy=policy, robot_xml=None, config=config,
+                        n_envs=min(config.episodes_per_shard, 16), action_hook=protection)
+    n_shards = -(-episodes // config.episodes_per_shard)
+    pending = iter(range(n_shards))
+    results: dict[int, list] = {}
+
+    def next_shards(capacity: int):
+        for _ in range(max(capacity, 0)):
+            shard = next(pending, None)
+            if shard is None:
+                return
+            yield shard, episodes
+
+    def deliver(shard_index: int, shard_results: list) -> None:
+        results[shard_index] = shard_results
+
+    runner = InlineExecutor(setup, lambda fell: None) if workers <= 1 else ProcessExecutor(
+        setup, workers, lambda fell: None)
+    try:
+        runner.run(next_shards, deliver)
+    finally:
+        runner.close()
+    ordered = [r for shard in range(n_shards) for r in results[shard]]
+    assert [r.spec.episode_index for r in ordered] == list(range(episodes))
+    assert all(len(shard_results) == len(shard_episode_ids(shard, config.episodes_per_shard, episodes))
+               for shard, shard_results in results.items())
+    return ordered
 
 
 def first_alarms(dataset, predictor: StreamingPredictor, threshold: float) -> dict[int, int | None]:
@@ -148,27 +200,21 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
     log("[2/4] protected closed loop")
     pol = NominalPolicy(policy)
     robot = build_robot(pol.contract)
-    # The twins' own config and factor table: the same episode specs, step for step.
+    # The twins' own config (factor table included): the same episode specs, step for step.
     config = GenerateConfig.from_json(twin.manifest["config"])
-    table = table_from_json(config.factor_table)
     features = {**frame_features(robot), **PROTECT_FEATURES}
-    env_features = {**frame_features(robot), "timestamp": Feature("float32", (), None, "s", "")}
-    env = _Env(robot, config, env_features, max_episode_steps(config, CONTROL_DT_S))
     protected_dir = out_dir / "protected"
     storage = Storage(protected_dir)
     storage.check_writable()
     storage.write_atomic(TASKS_PATH, tasks_parquet())
-    shards, results, engaged_at = [], [], {}
-    for index in range(episodes):
-        spec = sample_episode(config, table, pol.contract.command_ranges, index)
-        episode = run_protected_episode(env, spec, pol, predictor, controller, threshold)
-        results.append(episode.result)
-        engaged_at[index] = episode.engage_step
-        if len(results) == config.episodes_per_shard or index == episodes - 1:
-            first_index = shards[-1]["first_index"] + shards[-1]["frames"] if shards else 0
-            shards.append(write_shard(storage, len(shards), results, features, first_index,
-                                      pol.contract.sha256, robot.model_sha256))
-            results = []
+    protection = Protection(str(Path(predictor_run).absolute()), controller, threshold)
+    protected = simulate_protected(config, policy, protection, episodes, workers or os.cpu_count() or 1)
+    engaged_at = {r.spec.episode_index: engage_step(r) for r in protected}
+    shards = []
+    for first in range(0, episodes, config.episodes_per_shard):
+        first_index = shards[-1]["first_index"] + shards[-1]["frames"] if shards else 0
+        shards.append(write_shard(storage, len(shards), protected[first: first + config.episodes_per_shard], features,
+                                  first_index, pol.contract.sha256, robot.model_sha256))
     storage.write_json(INFO_PATH, info_json(features, shards))
     manifest = falldata_json(config, pol.contract, robot, shards, features)
     manifest["closed_loop"] = {"predictor_run": str(Path(predictor_run).absolute()), "threshold": threshold,

@@ -28,14 +28,12 @@ from __future__ import annotations
 
 import json
 from collections import deque
-from dataclasses import replace
 from pathlib import Path
 from typing import Protocol
 
 import mujoco
 import numpy as np
 
-from falldata.damage.metrics import DamageAccumulator, DamageLayout, DamageMetrics
 from falldata.errors import FalldataError
 from falldata.contracts.walking import (
     ACTION_CLIP, CONTROL_DT_S, G1_DEFAULT_JOINT_POS, OBS_DIM, OBS_SLICES, GaitPhase, NominalPolicy, build_observation,
@@ -43,13 +41,13 @@ from falldata.contracts.walking import (
 from falldata.contracts.attitude import projected_gravity
 from falldata.contracts.onnx import onnx_session, session_metadata
 from falldata.contracts.protective import (
-    PROTECTIVE_ACTION_DIM, PROTECTIVE_EPISODE_STEPS, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, PROTECTIVE_OBS_DIM,
+    PROTECTIVE_ACTION_DIM, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, PROTECTIVE_OBS_DIM,
     frame_from_data,
 )
 from falldata.sim.pd import (
-    NO_GAIN_SCALE, GainScale, PdCommand, actuator_ids, apply_pd_command, nominal_gains,
+    PdCommand, actuator_ids, nominal_gains,
 )
-from falldata.sim.robot import SUBSTEPS, RobotModel
+from falldata.sim.robot import RobotModel
 
 DAMPING_KP_NM_PER_RAD = 1e-5        # paper: "Kp = 10e-5 (~0)"; a hair above 0 keeps the target defined
 DAMPING_KD_NMS_PER_RAD = 10.0
@@ -229,6 +227,25 @@ def make_baseline(name: str, policy: NominalPolicy | None = None, **nominal_opti
     raise FalldataError(f"unknown baseline {name!r}; choose one of {', '.join(BASELINES)}")
 
 
+def check_controller_name(name: str) -> None:
+    """Refuse, in one line and before any work starts, a name `make_controller` would not resolve."""
+    if name in BASELINES:
+        return
+    if name.endswith(".onnx"):
+        OnnxController(name)         # refuses a missing or mismatched file now, not in a worker
+        return
+    raise FalldataError(f"unknown controller {name!r}: use {', '.join(BASELINES)} or PATH.onnx")
+
+
+def make_controller(name: str, policy: NominalPolicy | None = None, **nominal_options) -> ProtectiveController:
+    """The controller a CLI name means: a baseline (`nominal` needs the walking policy and takes
+    NominalController's options) or an exported protective policy, PATH.onnx."""
+    if name in BASELINES:
+        return make_baseline(name, policy, **nominal_options)
+    check_controller_name(name)
+    return OnnxController(name)
+
+
 # -- exported protective policy ---------------------------------------------------------------
 class OnnxController:
     """An exported protective policy (ONNX) under the contract above."""
@@ -287,54 +304,3 @@ class OnnxController:
         target = bound_targets(self._default + self._scale * self._last_action, data.qpos[robot.qpos_adr],
                                robot.joint_range, self._velocity_limit)
         return PdCommand(target, self._kp, self._kd)
-
-
-# -- the episode ---------------------------------------------------------------------------------
-def rollout_protective_episode(
-    robot: RobotModel,
-    model: mujoco.MjModel,
-    data: mujoco.MjData,
-    controller: ProtectiveController,
-    n_steps: int = PROTECTIVE_EPISODE_STEPS,
-    accumulator: DamageAccumulator | None = None,
-    gain_scale: GainScale = NO_GAIN_SCALE,
-) -> DamageMetrics:
-    """Switch to `controller` at the current state, run n_steps x 4 substeps, return the damage.
-
-    A trial whose simulation diverges (MuJoCo's bad-qacc warning, or a non-finite state,
-    which also ends it) comes back with `diverged` set; eval-damage leaves it out of the
-    tables and counts it.
-
-    `model` is the env's own copy: its PD gains are edited during the episode and restored
-    after it. Every command's gains are multiplied by `gain_scale`, the state's dynamics
-    mismatch (falldata.sim.restore.mismatch_gain_scale), which the controller's gains would
-    otherwise overwrite. `accumulator` (reset here: one trial per episode) defaults to the robot's
-    layout (all bodies, 29 joints, head and hands protected). The state is used as it is,
-    without mj_forward, so that a state restored with mj_setState continues bit-exactly.
-    """
-    if n_steps < 1:
-        raise FalldataError(f"a protective episode needs at least one control step, got {n_steps}")
-    acc = accumulator if accumulator is not None else DamageAccumulator(DamageLayout.from_robot(robot), model)
-    if acc.model is not model:
-        raise FalldataError("the damage accumulator was made for another model than the one being stepped")
-    acc.reset()
-    ids = actuator_ids(robot, model)
-    saved = model.actuator_gainprm[ids].copy(), model.actuator_biasprm[ids].copy()
-    badqacc = data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
-    warnings_before = badqacc.number
-    try:
-        controller.reset(model, data, robot)
-        for step in range(n_steps):
-            apply_pd_command(model, data, ids, gain_scale.apply(controller.targets_and_gains(model, data, robot)))
-            for _ in range(SUBSTEPS):
-                mujoco.mj_step(model, data)
-                acc.update(data)
-            if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
-                break                                   # diverged: flagged below, stepping stops
-    finally:
-        model.actuator_gainprm[ids], model.actuator_biasprm[ids] = saved
-    metrics = acc.metrics()
-    finite = bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
-    if badqacc.number > warnings_before or not finite:
-        metrics = replace(metrics, diverged=True)
-    return metrics

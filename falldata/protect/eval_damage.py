@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from falldata.protect.controllers import BASELINES, OnnxController, make_baseline, rollout_protective_episode
+from falldata.protect.controllers import check_controller_name, make_controller
+from falldata.protect.rollout import rollout_protective_episode
 from falldata.damage.metrics import (
     TABLE_COLUMNS, DamageAccumulator, DamageLayout, format_paired_table, format_table, paired_difference, summarise,
 )
@@ -34,21 +35,11 @@ from falldata.sim.restore import episode_model, restore_step
 from falldata.sim.robot import build_robot
 
 
-def check_controller_name(name: str) -> None:
-    if name in BASELINES:
-        return
-    if name.endswith(".onnx"):
-        OnnxController(name)         # refuses a missing or mismatched file now, not in a worker
-        return
-    raise FalldataError(f"unknown controller {name!r}: use {', '.join(BASELINES)} or PATH.onnx")
-
-
 def _controller(name: str, policy: NominalPolicy, nominal_input: np.ndarray | None):
+    """The trial's controller; `nominal` continues from the recorded policy input when there is one."""
     if name == "nominal":
-        return make_baseline("nominal", policy, observation_history=nominal_input)
-    if name in BASELINES:
-        return make_baseline(name, policy)
-    return OnnxController(name)
+        return make_controller(name, policy, observation_history=nominal_input)
+    return make_controller(name, policy)
 
 
 _WORKER: dict = {}

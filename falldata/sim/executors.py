@@ -12,7 +12,7 @@ import queue as queue_module
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from falldata.sim.config import GenerateConfig
 from falldata.sim.episode import sample_episode
@@ -28,6 +28,9 @@ class WorkerSetup:
     robot_xml: Path | None
     config: GenerateConfig
     n_envs: int
+    #: None, or a picklable spec whose `build(robot, policy)` returns the simulator's ActionHook
+    #: (built in the worker: ONNX sessions do not pickle), e.g. falldata.protect.closed_loop.Protection.
+    action_hook: Any = None
 
 
 _CACHE: dict = {}
@@ -48,8 +51,9 @@ def _simulator(setup: WorkerSetup):
         mujoco.set_mju_user_warning(lambda message: None)
         policy = NominalPolicy(setup.policy)
         robot = build_robot(policy.contract, setup.robot_xml)
+        hook = setup.action_hook.build(robot, policy) if setup.action_hook is not None else None
         _CACHE.update(setup=setup, policy=policy, table=table_from_json(setup.config.factor_table),
-                      sim=FallSimulator(robot, policy, setup.config, setup.n_envs))
+                      sim=FallSimulator(robot, policy, setup.config, setup.n_envs, hook=hook))
     return _CACHE
 
 

@@ -16,8 +16,8 @@ per control step over all running envs (`_observe_batch`, `_act_and_step_batch`,
 `_record_peaks_batch`): the envs' frame buffers, substep sensor/cfrc buffers, commands,
 factor flags and last actions are rows of arrays owned by the batch (`_Batch`), so a
 column is written for all envs by one indexed assignment, and per-substep peaks are
-vectorised over envs and substeps. The per-env methods (`_Env.observe`,
-`_Env.act_and_step`) run the same batch code on a batch of one, so both paths perform the
+vectorised over envs and substeps. The per-env methods (`SimEnv.observe`,
+`SimEnv.act_and_step`) run the same batch code on a batch of one, so both paths perform the
 same floating-point operations in the same order (the batched reductions reproduce
 np.linalg.norm's summation order; frames are bit-identical to a per-env loop).
 While an env's model equals the pristine one (no model-editing factor has acted, and
@@ -31,7 +31,7 @@ from __future__ import annotations
 import copy
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Protocol, Sequence
 
 import mujoco
 import numpy as np
@@ -164,11 +164,11 @@ class _Batch:
         self.contact_force_adr = [
             _index(np.concatenate([robot.body_contact_adr[:, c], robot.protected_contact_adr[:, c]])) for c in (1, 2, 3)
         ]
-        # Pristine model that envs step on while their own copy equals it (see `_Env.start`).
+        # Pristine model that envs step on while their own copy equals it (see `SimEnv.start`).
         self.step_model = copy.deepcopy(model) if n_slots > 1 else None
 
 
-class _Env:
+class SimEnv:
     """One batch slot: its own model copy, data, and the episode it is running.
 
     Created alone (no `batch`), an env owns a batch of one slot.
@@ -325,7 +325,9 @@ class _Env:
 
     def act_and_step(self, action: np.ndarray, action_scale: float) -> None:
         """Queue the PD target, run the 4 substeps, record peaks, check impact and validity."""
-        _act_and_step_batch([self], np.array([self.slot]), np.asarray(action)[None], action_scale)
+        action = np.asarray(action)
+        _act_and_step_batch([self], np.array([self.slot]), action[None].astype(np.float32), action_scale,
+                            None if action.dtype == np.float32 else {0: action})
 
     def _queue_and_step(self, target: np.ndarray) -> None:
         """Queue `target` behind the active latency, then run the substeps, keeping sensors."""
@@ -427,7 +429,7 @@ class _Env:
 
 
 # -- batched per-step work: envs of one _Batch; `sel` indexes their slots, in envs order ----------
-def _observe_batch(envs: Sequence[_Env], sel, phase: np.ndarray, out: np.ndarray) -> None:
+def _observe_batch(envs: Sequence[SimEnv], sel, phase: np.ndarray, out: np.ndarray) -> None:
     """Record the true state of this step for `envs` and write their policy inputs into `out`.
 
     `phase` [n, 2] and `out` [n, OBS_DIM] are in the order of `envs`.
@@ -477,16 +479,25 @@ def _observe_batch(envs: Sequence[_Env], sel, phase: np.ndarray, out: np.ndarray
     B["observation.policy_input"][rows] = out
 
 
-def _act_and_step_batch(envs: Sequence[_Env], sel, actions: np.ndarray, action_scale: float) -> None:
-    """Queue each env's PD target, run its substeps; then record peaks and check the episodes' ends."""
+def _act_and_step_batch(envs: Sequence[SimEnv], sel, actions: np.ndarray, action_scale: float,
+                        replaced: dict[int, np.ndarray] | None = None) -> None:
+    """Queue each env's PD target, run its substeps; then record peaks and check the episodes' ends.
+
+    `replaced` ({row: action}, see ActionHook.override) overrides rows of `actions`.
+    """
     batch = envs[0].batch
     B = batch.buffers
     steps = np.array([env.step for env in envs])
     rows = (sel, steps) if isinstance(sel, np.ndarray) else (np.arange(len(envs)), steps)
     actions = np.clip(actions, -ACTION_CLIP, ACTION_CLIP)
+    default = batch.default_joint_pos[sel]
+    targets = default + action_scale * actions
+    for row, action in (replaced or {}).items():
+        action = np.clip(action, -ACTION_CLIP, ACTION_CLIP)
+        actions[row] = action
+        targets[row] = default[row] + action_scale * action
     batch.last_action[sel] = actions
     B["action"][rows] = actions
-    targets = batch.default_joint_pos[sel] + action_scale * actions
     Q, V, C = batch.qpos, batch.qvel, batch.ctrl
     for env, target in zip(envs, targets):
         env._queue_and_step(target)
@@ -528,15 +539,39 @@ def _record_peaks_batch(batch: _Batch, sel, rows) -> None:
     B["peak.ground_impulse_ns"][rows] = (total.max(axis=1) * SIM_DT_S)[:, None]
 
 
-class FallSimulator:
-    """Runs episode specs on `n_envs` lockstep envs sharing one batched policy."""
+class ActionHook(Protocol):
+    """Takes over envs' actions from the nominal policy, e.g. a protective controller after a
+    fall is predicted (falldata.protect.closed_loop). Per control step of the running envs,
+    the simulator applies onsets, records the step's observation (`env.buffers[column][env.step]`),
+    runs the policy, calls `override`, then steps the physics with the (possibly replaced) actions."""
 
-    def __init__(self, robot: RobotModel, policy: NominalPolicy, config: GenerateConfig, n_envs: int = 16):
-        self.robot, self.policy, self.config = robot, policy, config
+    def start(self, env: SimEnv) -> None:
+        """An episode begins in `env` (its spec is `env.spec`)."""
+
+    def override(self, envs: Sequence[SimEnv], actions: np.ndarray) -> dict[int, np.ndarray]:
+        """Replacement actions for the envs it controls: {row in envs: action [29]} in raw policy
+        units (PD target = default + action_scale * action, clipped to +-ACTION_CLIP), given the
+        policy's `actions` [len(envs), 29]. A replacement's PD target is computed in its own
+        precision (float64 from a controller), not the policy's float32. The hook may also edit an
+        env's PD gains through `env.model` (restored at the next episode start)."""
+
+    def finish(self, env: SimEnv, result: EpisodeResult) -> None:
+        """`env`'s episode ended with `result` (add per-step frames to `result.frames` here)."""
+
+
+class FallSimulator:
+    """Runs episode specs on `n_envs` lockstep envs sharing one batched policy.
+
+    `hook` (optional) may replace some envs' actions after the policy has acted (ActionHook).
+    """
+
+    def __init__(self, robot: RobotModel, policy: NominalPolicy, config: GenerateConfig, n_envs: int = 16,
+                 hook: ActionHook | None = None):
+        self.robot, self.policy, self.config, self.hook = robot, policy, config, hook
         features = step_buffers(robot)
         self.max_steps = max_episode_steps(config, CONTROL_DT_S)
         self.batch = _Batch(robot, features, self.max_steps, n_envs)
-        self.envs = [_Env(robot, config, features, self.max_steps, self.batch, slot) for slot in range(n_envs)]
+        self.envs = [SimEnv(robot, config, features, self.max_steps, self.batch, slot) for slot in range(n_envs)]
         self.phase = GaitPhase(n_envs)
         self.obs = np.zeros((n_envs, OBS_DIM), dtype=np.float32)
         self.default_joint_pos = policy.contract.default_joint_pos
@@ -544,7 +579,7 @@ class FallSimulator:
     def run(self, specs: Sequence[EpisodeSpec], on_episode=None) -> list[EpisodeResult]:
         queue = deque(specs)
         results: dict[int, EpisodeResult] = {}
-        running: dict[int, _Env] = {}
+        running: dict[int, SimEnv] = {}
         action_scale = self.policy.contract.action_scale
 
         def refill(slot: int) -> None:
@@ -553,6 +588,8 @@ class FallSimulator:
                 env.start(queue.popleft(), self.default_joint_pos)
                 self.phase.reset([slot])
                 running[slot] = env
+                if self.hook is not None:
+                    self.hook.start(env)
 
         for slot in range(len(self.envs)):
             refill(slot)
@@ -572,11 +609,14 @@ class FallSimulator:
             if obs is not self.obs:
                 self.obs[sel] = obs
             actions = self.policy.act(obs)
-            _act_and_step_batch(envs, sel, actions, action_scale)
+            replaced = self.hook.override(envs, actions) if self.hook is not None else None
+            _act_and_step_batch(envs, sel, actions, action_scale, replaced)
             self.phase.advance(self.batch.command)
             for env in envs:
                 if env.done:
                     result = env.result()
+                    if self.hook is not None:
+                        self.hook.finish(env, result)
                     results[result.spec.episode_index] = result
                     del running[env.slot]
                     if on_episode is not None:
