@@ -25,10 +25,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from falldata.contracts.onnx import onnx_session  # noqa: E402
+from falldata.contracts.predictor import OUTPUTS  # noqa: E402
 from falldata.labels import AMBIGUOUS, FALLING, SAFE  # noqa: E402
 from predictor.batching import targets  # noqa: E402
 from predictor.data import Normalizer, Sequences  # noqa: E402
-from predictor.export import OUTPUTS, onnx_bytes  # noqa: E402
+from predictor.export import onnx_bytes  # noqa: E402
 from predictor.models import build_model  # noqa: E402
 from predictor.threads import ThreadGovernor, default_threads, wanted_threads  # noqa: E402
 from predictor.train import TrainConfig, fit  # noqa: E402
@@ -97,18 +99,13 @@ def bench_loading(dataset_dir: Path) -> None:
 
 
 def bench_latency(arch: str, steps: int) -> float:
-    import onnxruntime as ort
-
     torch.manual_seed(0)
     model = build_model(arch, N_FEATURES).eval()
     normalizer = Normalizer(np.zeros(N_FEATURES), np.ones(N_FEATURES))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "predictor.onnx"
         path.write_bytes(onnx_bytes(model, normalizer))
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        session = onnx_session(path, "benchmark predictor")
     features = np.random.default_rng(0).standard_normal((steps, 1, N_FEATURES), dtype=np.float32)
     hidden = np.zeros((1, 1, model.state_size), dtype=np.float32)
     times = np.empty(steps)

@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from falldata.contracts.protective import PROTECTIVE_EPISODE_STEPS
+
 POLICY_DIR = Path(__file__).resolve().parent
 
 
@@ -92,7 +94,7 @@ class RewardConfig:
 class EnvConfig:
     stage: int = 1                                  # 1: capsule colliders, 2: full meshes
     num_envs: int = 64
-    episode_steps: int = 40                         # paper: fixed episode length (50 Hz)
+    episode_steps: int = PROTECTIVE_EPISODE_STEPS   # paper: fixed episode length (50 Hz)
     action_scale: float = 0.25                      # target = default + scale * action (rad)
     #: PD damping kd of the leg and waist joints while the protective policy acts
     #: (N*m*s/rad); their stiffness kp, and both gains of the arms, stay the nominal walking

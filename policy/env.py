@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -36,22 +37,20 @@ from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S
 from falldata.sim.restore import apply_model_edits
 from falldata.sim.robot import ROOT_BODY, SUBSTEPS, RobotModel
+from falldata.sim.simulator import MUTABLE_MODEL_FIELDS
 from policy.config import EnvConfig
-from policy.init_sets import InitPool
+from policy.init_sets import InitPool, pool_from_set, stage_one_pool
 from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, noisy_frame
-from policy.randomization import apply_randomization, sample_randomization
+from policy.randomization import RANDOMIZED_MODEL_FIELDS, apply_randomization, sample_randomization
 from policy.rewards import (
     IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_substep, regulation_penalties, reward_spec,
     weight_vector,
 )
+from policy.scene import stage_robot
 from policy.vulnerability import contact_parts
 
-#: Model fields that factor edits or domain randomisation write; restored at every reset.
-MODEL_FIELDS = (
-    "geom_pos", "geom_size", "geom_quat", "geom_aabb", "geom_rbound", "geom_contype", "geom_conaffinity",
-    "hfield_data", "actuator_gainprm", "actuator_biasprm", "body_ipos", "body_mass", "geom_friction",
-    "geom_solref", "pair_friction", "pair_solref", "jnt_range",
-)
+#: Model fields that factor edits (the simulator's list) or domain randomisation write; restored at every reset.
+MODEL_FIELDS = MUTABLE_MODEL_FIELDS + RANDOMIZED_MODEL_FIELDS
 N_IMPACT = len(IMPACT_TERMS)
 ARM_JOINT_WORDS = ("shoulder", "elbow", "wrist")         # the 14 arm joints' names contain one of these
 
@@ -238,3 +237,16 @@ class FallEnv:
         critic = torch.as_tensor(np.concatenate([self.clean_history.reshape(n, -1), self.extras_obs], axis=1),
                                  dtype=torch.float32)
         return TensorDict({"policy": policy, "critic": critic}, batch_size=[n])
+
+
+def make_env(config: EnvConfig, init_dir: Path | None, work_dir: Path, stage_one_states: int = 4096) -> FallEnv:
+    """A FallEnv on `config.stage`'s scene: stage 2 from the init-state set `init_dir`,
+    stage 1 from `stage_one_states` random near-default states."""
+    robot = stage_robot(config.stage, work_dir)
+    if config.stage == 2:
+        if init_dir is None:
+            raise FalldataError("stage 2 trains from an init-state set: give init_dir")
+        pool = pool_from_set(init_dir)
+    else:
+        pool = stage_one_pool(robot, stage_one_states, config.seed, default_joint_pos(robot))
+    return FallEnv(config, pool, robot)

@@ -10,7 +10,6 @@ held-out set, each a complete init-state folder that `falldata eval-damage` read
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +21,7 @@ import pyarrow.parquet as pq
 from falldata.sim.pd import NO_GAIN_SCALE, GainScale
 from falldata.contracts.protective import PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY
 from falldata.damage.metrics import adjacent_bodies
-from falldata.dataset.layout import atomic_write_bytes, atomic_write_json
+from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
 from falldata.errors import FalldataError
 from falldata.protect.init_states import (
     StageOneConfig, ValidityConfig, open_init_states, rejection_reason, stage_one_candidates, state_gain_scales,
@@ -98,12 +97,11 @@ def split_init_states(init_dir: Path, train_dir: Path, held_out_dir: Path, held_
 def _write_subset(manifest: dict, table, out_dir: Path, split: dict) -> None:
     if (out_dir / "manifest.json").exists():
         raise FalldataError(f"{out_dir} already holds an init-state set")
-    sink = io.BytesIO()
-    pq.write_table(table, sink, compression="zstd")
+    encoded = parquet_bytes(table)
     relative = "states/file-000.parquet"
-    atomic_write_bytes(out_dir / relative, sink.getvalue())
+    atomic_write_bytes(out_dir / relative, encoded)
     sub = json.loads(json.dumps(manifest))
-    sub["files"] = [{"file": relative, "states": table.num_rows, "sha256": hashlib.sha256(sink.getvalue()).hexdigest()}]
+    sub["files"] = [{"file": relative, "states": table.num_rows, "sha256": hashlib.sha256(encoded).hexdigest()}]
     sub["counts"] = {"kept": table.num_rows, "parent": manifest.get("counts", {})}
     sub["split"] = split
     atomic_write_json(out_dir / "manifest.json", sub)

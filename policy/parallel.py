@@ -15,12 +15,13 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from policy.env import make_env
+
 
 def _worker(conn, config, init_dir, work_dir) -> None:
     import torch as _torch
 
     _torch.set_num_threads(1)
-    from policy.train import make_env
 
     env = make_env(config, init_dir, work_dir)
     conn.send(("ready", env.action_low, env.action_high, env.default_q, env.kp, env.kd))

@@ -15,6 +15,9 @@ import numpy as np
 
 from policy.config import RandomizationConfig
 
+#: Model fields `apply_randomization` writes beyond the factors' (falldata.sim.simulator.MUTABLE_MODEL_FIELDS).
+RANDOMIZED_MODEL_FIELDS = ("body_mass", "geom_solref", "pair_friction", "pair_solref", "jnt_range")
+
 
 @dataclass(frozen=True, eq=False)
 class Randomization:

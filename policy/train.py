@@ -16,24 +16,11 @@ from pathlib import Path
 
 import torch
 
-from falldata.protect.controllers import default_joint_pos
 from falldata.errors import FalldataError
 from policy.config import EnvConfig, PPOConfig
-from policy.env import FallEnv
+from policy.env import make_env
 from policy.export import export_actor
-from policy.init_sets import pool_from_set, stage_one_pool
-from policy.scene import stage_robot
-
-
-def make_env(config: EnvConfig, init_dir: Path | None, work_dir: Path, stage_one_states: int = 4096):
-    robot = stage_robot(config.stage, work_dir)
-    if config.stage == 2:
-        if init_dir is None:
-            raise FalldataError("stage 2 trains from an init-state set: give init_dir")
-        pool = pool_from_set(init_dir)
-    else:
-        pool = stage_one_pool(robot, stage_one_states, config.seed, default_joint_pos(robot))
-    return FallEnv(config, pool, robot)
+from policy.parallel import ProcessFallEnv
 
 
 def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, resume: Path | None = None,
@@ -56,7 +43,6 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
     config = replace(env_config or EnvConfig(), stage=stage, num_envs=num_envs, seed=seed)
     torch.manual_seed(seed)
     if workers > 1:
-        from policy.parallel import ProcessFallEnv
         env = ProcessFallEnv(config, init_dir, out_dir, workers)
     else:
         env = make_env(config, init_dir, out_dir)

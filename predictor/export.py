@@ -1,6 +1,6 @@
 """Export a trained predictor as a streaming ONNX graph: one 50 Hz step per call.
 
-Contract (RUN_DIR/predictor.onnx):
+The graph implements falldata.contracts.predictor (which also runs it for every caller):
   inputs   features    float32 [batch, 63]           raw features, order = config.json feature_names
            hidden      float32 [1, batch, H]         zeros at episode start
   outputs  fall_prob   float32 [batch]               P(falling) = softmax(logits)[1]
@@ -14,15 +14,13 @@ from __future__ import annotations
 import io
 import warnings
 
-import numpy as np
 import torch
 from torch import nn
 
+from falldata.contracts.predictor import INPUTS, OUTPUTS
 from predictor.data import Normalizer
 from predictor.models import GRUPredictor, WindowMLP
 
-INPUTS = ("features", "hidden")
-OUTPUTS = ("fall_prob", "hidden_out")
 OPSET = 17
 
 
@@ -64,13 +62,3 @@ def onnx_bytes(model: nn.Module, normalizer: Normalizer) -> bytes:
             opset_version=OPSET, dynamo=False,
         )
     return buffer.getvalue()
-
-
-def stream_onnx(session, features: np.ndarray, state_size: int) -> np.ndarray:
-    """Run an onnxruntime session over one episode [T, F] step by step; fall_prob [T]."""
-    hidden = np.zeros((1, 1, state_size), dtype=np.float32)
-    out = np.empty(len(features), dtype=np.float32)
-    for t, row in enumerate(np.asarray(features, dtype=np.float32)):
-        prob, hidden = session.run(list(OUTPUTS), {"features": row[None], "hidden": hidden})
-        out[t] = prob[0]
-    return out

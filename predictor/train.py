@@ -34,7 +34,8 @@ from falldata.errors import FalldataError
 from falldata.labels import dataset_fps, open_labels
 from predictor.batching import DEFAULT_CHUNK_STEPS, IGNORE, batches, chunks, targets
 from predictor.data import Normalizer, Sequences, load_groups, split_episodes
-from predictor.export import INPUTS, OUTPUTS, onnx_bytes
+from falldata.contracts.predictor import INPUTS, OUTPUTS
+from predictor.export import onnx_bytes
 from predictor.features import feature_spec
 from predictor.memory import keep_freed_memory
 from predictor.models import ARCHS, build_model

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from falldata.assets import resolve_policy, sha256_file
+from falldata.contracts.onnx import onnx_session, session_metadata
 from falldata.errors import FalldataError
 
 #: holosoma's G1 default pose (rad), by joint name; used when the ONNX file has none.
@@ -97,7 +98,7 @@ class PolicyContract:
 
 
 def _metadata(session, path: Path) -> dict:
-    raw = session.get_modelmeta().custom_metadata_map
+    raw = session_metadata(session)
     missing = [key for key in ("dof_names", "kp", "kd") if key not in raw]
     if missing:
         raise FalldataError(f"policy {path} lacks ONNX metadata {missing} (see README policy contract)")
@@ -135,16 +136,8 @@ class NominalPolicy:
     """Batched ONNX inference of the nominal walking policy on one CPU thread."""
 
     def __init__(self, name_or_path: str = "ppo"):
-        import onnxruntime as ort
-
         path = resolve_policy(name_or_path)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        try:
-            session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise FalldataError(f"policy {path} is not a valid ONNX model: {str(exc).splitlines()[0]}") from None
+        session = onnx_session(path, f"policy {path}")
         meta = _metadata(session, path)
         inputs, outputs = session.get_inputs(), session.get_outputs()
         if len(inputs) != 1 or inputs[0].shape[-1] != OBS_DIM:
@@ -171,7 +164,7 @@ class NominalPolicy:
             command_ranges={key: (float(lo), float(hi)) for key, (lo, hi) in ranges.items() if key != "heading"},
             training_noise=_training_noise(meta, sha256, path),
         )
-        self._session = ort.InferenceSession(_dynamic_batch_model(path), options, providers=["CPUExecutionProvider"])
+        self._session = onnx_session(_dynamic_batch_model(path), f"policy {path}")
         self._input_name = inputs[0].name
 
     def act(self, observations: np.ndarray) -> np.ndarray:

@@ -21,7 +21,6 @@ them (falldata.protect.controllers.GainScale), so the mismatch carries on past t
 from __future__ import annotations
 
 import hashlib
-import io
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -35,7 +34,7 @@ from falldata.contracts.predictor import StreamingPredictor
 from falldata.contracts.protective import PROTECTIVE_FRAME_TERMS, PROTECTIVE_HISTORY, frame_from_data, frames_from_recording
 from falldata.sim.pd import GainScale
 from falldata.damage.metrics import adjacent_bodies
-from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, read_json
+from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes, read_json
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
@@ -314,12 +313,11 @@ def write_init_set(out_dir: Path, kept: list[Candidate], robot: RobotModel, stag
     """Write states + manifest.json (last: marks the set complete); returns the manifest."""
     files = []
     for index, start in enumerate(range(0, len(kept), STATES_PER_FILE)):
-        sink = io.BytesIO()
-        pq.write_table(_states_table(kept[start: start + STATES_PER_FILE]), sink, compression="zstd")
+        encoded = parquet_bytes(_states_table(kept[start: start + STATES_PER_FILE]))
         relative = STATES_FILE.format(index=index)
-        atomic_write_bytes(Path(out_dir) / relative, sink.getvalue())
+        atomic_write_bytes(Path(out_dir) / relative, encoded)
         files.append({"file": relative, "states": min(STATES_PER_FILE, len(kept) - start),
-                      "sha256": hashlib.sha256(sink.getvalue()).hexdigest()})
+                      "sha256": hashlib.sha256(encoded).hexdigest()})
     manifest = {
         "kind": INIT_KIND,
         "schema_version": SCHEMA_VERSION,
