@@ -1,6 +1,6 @@
 """Actor and critic observations.
 
-Actor ("policy" group): the falldata.protect.controllers protective contract, exactly:
+Actor ("policy" group): the protective observation contract (falldata.contracts.protective), exactly:
 per frame roll/pitch (2), base angular velocity (3, pelvis frame), projected gravity (3),
 q - q_default (29), dq (29), previous action (29) = 95; 5 frames oldest first = 475.
 Training adds the paper's observation noise to the measured terms (not to the action).

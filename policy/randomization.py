@@ -3,7 +3,7 @@
 `sample_randomization` draws one env's parameters; `apply_randomization` writes them into
 the env's model after its pristine values were restored (env.restore_model). The PD gains
 are not written here: the env scales the policy's kp/kd by `kp_scale`/`kd_scale` when it
-sets the PD (falldata.protect.controllers.apply_pd_command semantics).
+sets the PD (falldata.sim.pd.apply_pd_command semantics).
 """
 
 from __future__ import annotations

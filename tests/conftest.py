@@ -18,6 +18,13 @@ from falldata.sim.robot import RobotModel, build_robot
 from falldata.sim.simulator import reset_pose
 
 
+def pytest_collection_modifyitems(config, items):
+    """Every test not marked `unit` is `integration` (see pyproject's markers)."""
+    for item in items:
+        if item.get_closest_marker("unit") is None:
+            item.add_marker(pytest.mark.integration)
+
+
 @pytest.fixture(scope="session")
 def policy() -> NominalPolicy:
     return NominalPolicy()

@@ -17,7 +17,7 @@ the switch, which happens at the same step in both):
 The predictor reads the true proprioception, as in the dataset it was trained on; sensor
 noise corrupts what the nominal policy sees. A dynamics mismatch stays in force after the
 switch: the protective controller's gains are multiplied by its stiffness/damping scales
-(falldata.protect.controllers.GainScale), as in eval-damage.
+(falldata.sim.pd.GainScale), as in eval-damage.
 """
 
 from __future__ import annotations

@@ -1,25 +1,26 @@
-"""Controllers for the protective episode, and the rollout that measures their damage.
+"""Controllers for the protective episode: the paper's baselines and an exported policy.
 
 The protective episode (paper: SafeFall policy) is 40 control steps at 50 Hz after a fall
 is detected, with the joint PD evaluated by MuJoCo at 200 Hz (4 substeps of 5 ms). Every
 controller has one interface: `reset(model, data, robot)` at the switch, then
 `targets_and_gains(model, data, robot) -> PdCommand` once per control step. The PD is the
 robot's torque actuator (tau = kp*target - kp*q - kd*dq, clipped to actuatorfrcrange), so a
-controller changes gains by editing the env's model copy (actuator_gainprm/biasprm), which
-`rollout_protective_episode` does and undoes.
+controller changes gains by editing the env's model copy (actuator_gainprm/biasprm, see
+falldata.sim.pd), which falldata.protect.rollout.rollout_protective_episode does and undoes.
+`make_controller(name)` resolves a CLI name (a baseline or PATH.onnx) for every caller.
 
 Baselines (paper, Table "Qualitative evaluations"):
 - `nominal`: the walking policy simply continues;
 - `default-pose`: hold DEFAULT_POSE (below) with the nominal gains;
 - `damping`: kp ~ 0 (1e-5), kd = 10, target = q at the switch, zero target velocity.
-`OnnxController` runs an exported protective policy (observation contract, see there); its
+`OnnxController` runs an exported protective policy (falldata.contracts.protective); its
 targets are bounded by the joints' position and velocity limits (`bound_targets`), the
 same bound policy/env.py trains under (paper Sec. III: "target joint positions ...
 bounded by the robot's joint position and velocity limits").
 
 Dynamics mismatch carries through the switch: an episode whose `dynamics_mismatch`
 factor had scaled its PD gains (falldata.sim.factors.dynamics_mismatch) keeps that scale
-under every controller, so `rollout_protective_episode` multiplies each command's kp/kd
+under every controller, so the rollout (and the closed loop) multiplies each command's kp/kd
 by the state's `GainScale` (falldata.sim.restore.mismatch_gain_scale) instead of letting the
 controller's own gains overwrite it. The torso CoM offset is in the model and stays anyway.
 """

@@ -15,7 +15,7 @@ the actor-observation contract) and `states/file-XXX.parquet`, one row per state
 float64 physics state, the last 5 actor-observation frames, provenance, and the
 `stiffness_scale` / `damping_scale` of the episode's dynamics mismatch at that time (1 where
 it had none or its onset was later): a protective controller's kp / kd are multiplied by
-them (falldata.protect.controllers.GainScale), so the mismatch carries on past the switch.
+them (falldata.sim.pd.GainScale), so the mismatch carries on past the switch.
 """
 
 from __future__ import annotations

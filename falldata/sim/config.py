@@ -57,12 +57,23 @@ class GenerateConfig:
     def config_hash(self) -> str:
         """Hash of the data-determining config: a dataset only ever resumes with the same one.
 
-        The policy and robot enter by content hash, not by path; the falldata version enters
-        too, so that a dataset never mixes episodes simulated by different code.
+        The policy and robot enter by content hash, not by path; the falldata version and every
+        factor's resolved settings (`factor_configs`) enter too, so that a dataset never mixes
+        episodes simulated by different code or ranges.
         """
         from falldata import __version__
 
         payload = self.to_json()
         payload.pop("policy")
         payload["falldata_version"] = __version__
+        payload["factor_configs"] = self.factor_configs()
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+    def factor_configs(self) -> dict[str, dict]:
+        """Every factor's settings as it runs (its config dataclass: the paper's ranges, with
+        `factor_settings` overrides and `training_noise`), factor -> field -> value. Part of the
+        config hash, so that a changed default range can never resume an older dataset."""
+        from falldata.sim.factors import FACTOR_NAMES, factor_settings
+
+        return {name: asdict(factor_settings(name, self.factor_settings.get(name, {}), self.training_noise))
+                for name in FACTOR_NAMES}

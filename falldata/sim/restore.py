@@ -8,7 +8,7 @@ foot slip lowers the stance foot's friction for its window).
 
 A protective controller sets its own PD gains, which would drop the mismatch's gain
 scaling (the CoM offset stays in the model): `mismatch_gain_scale` gives the scales that
-the controller's gains are multiplied by instead (falldata.protect.controllers.GainScale).
+the controller's gains are multiplied by instead (falldata.sim.pd.GainScale).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ Switching at onset models a change the controller did not expect (a payload shif
 actuator's gains drifting after a thermal limit, a firmware gain table swapped). Once
 applied it stays for the rest of the episode, and a protective episode started from one
 of its states keeps it: the protective controller's gains are scaled by the same factors
-(falldata.protect.controllers.GainScale), the CoM offset is part of the restored model.
+(falldata.sim.pd.GainScale), the CoM offset is part of the restored model.
 """
 
 from __future__ import annotations
