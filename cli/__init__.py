@@ -1,0 +1,1 @@
+"""The `falldata` command line: thin Typer verbs (main) and the demo pipeline (demo)."""

@@ -1,4 +1,4 @@
-"""ONNX export of the actor under falldata.protect.controllers' protective contract.
+"""ONNX export of the actor under the protective observation contract (falldata.contracts.protective).
 
 Graph: obs [B, 475] -> the actor's empirical normaliser -> MLP -> mean action ->
 clamp to the bounds that keep q_default + action_scale * a inside every joint's range

@@ -1,0 +1,1 @@
+"""The fall predictor: features, sequences, GRU/MLP models, training, evaluation, ONNX export."""

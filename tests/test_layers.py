@@ -75,3 +75,15 @@ def test_the_cycle_check_finds_a_cycle(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path))
     graph = grimp.build_graph("cyclic", cache_dir=None)
     assert import_cycles(graph) == [["cyclic.a", "cyclic.b"]]
+
+
+def test_every_module_says_what_it_holds():
+    """A module docstring on every module (the README's Architecture lists their first lines)."""
+    import ast
+
+    missing = []
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            if not ast.get_docstring(ast.parse(path.read_text())):
+                missing.append(str(path.relative_to(ROOT)))
+    assert missing == []
