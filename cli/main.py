@@ -1,7 +1,13 @@
-"""The `falldata` command line (Typer). Each verb is a thin wrapper over a library function."""
+"""The `falldata` command line (Typer). Each verb is a thin wrapper over a library function.
+
+Option defaults are read from the typed configs (GenerateConfig, EpisodeConfig,
+FallConfirmConfig, policy's EnvConfig, the label defaults), not restated here. The
+shared helpers are in cli.common, the `demo` pipeline in cli.demo.
+"""
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from pathlib import Path
@@ -9,7 +15,18 @@ from typing import Optional
 
 import typer
 
-from falldata.errors import FalldataError
+from cli.common import export_first, fail, print_summary, run
+from falldata.labels import DEFAULT_T1, DEFAULT_T2
+from falldata.sim.config import EpisodeConfig, GenerateConfig
+from falldata.sim.falls import FallConfirmConfig
+from policy.config import EnvConfig
+
+GENERATE = GenerateConfig()
+EPISODE = EpisodeConfig()
+FALL = FallConfirmConfig()
+ENV = EnvConfig()
+#: `generate` without --episodes or --falls
+DEFAULT_EPISODES = 32
 
 app = typer.Typer(
     add_completion=False,
@@ -19,74 +36,11 @@ app = typer.Typer(
 )
 
 
-def _fail(message: str, code: int = 1) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code)
+GENERATE_HELP = """Simulate perturbed G1 walking episodes and store them as a LeRobot-v3 dataset.
 
-
-def _run(fn, *args, **kwargs):
-    """Call `fn`; a FalldataError becomes one line on stderr and exit code 1."""
-    try:
-        return fn(*args, **kwargs)
-    except FalldataError as exc:
-        _fail(str(exc))
-    except KeyboardInterrupt:
-        _fail("interrupted; completed shards are kept and the next run resumes", 130)
-
-
-def _print_summary(summary, header: str = "dataset") -> None:
-    import numpy as np
-
-    impacts = np.asarray(summary.impact_times_s)
-    spread = (
-        f"impact time {impacts.mean():.2f} ± {impacts.std():.2f} s (min {impacts.min():.2f}, max {impacts.max():.2f})"
-        if impacts.size else "impact time: no falls"
-    )
-    typer.echo(
-        f"{header}: {summary.out_dir}\n"
-        f"  episodes {summary.episodes} (new {summary.new_episodes}), falls {summary.falls} "
-        f"({100 * summary.falls / max(summary.episodes, 1):.0f}%), invalid {summary.invalid}, frames {summary.frames}\n"
-        f"  {spread}\n"
-        f"  throughput {summary.episodes_per_s:.2f} episodes/s over {summary.elapsed_s:.1f} s"
-    )
-
-
-@app.command()
-def generate(
-    out_dir: str = typer.Argument(
-        ..., help="Dataset directory or pyarrow filesystem URI (created, or resumed if it holds the same config)."),
-    episodes: Optional[int] = typer.Option(None, "--episodes", help="Stop at this many episodes (falls + recoveries)."),
-    falls: Optional[int] = typer.Option(None, "--falls", help="Stop once this many episodes fell."),
-    factors: int = typer.Option(3, "--factors", help="Most failure factors combined in one trajectory, 1..3."),
-    seed: int = typer.Option(0, "--seed", help="Base seed; episode i uses (seed, i) alone."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
-    mcap: int = typer.Option(0, "--mcap", help="Also export the first N episodes as MCAP into OUT_DIR/mcap/."),
-    policy: str = typer.Option("ppo", "--policy", help="Nominal policy: ppo, fastsac, or PATH.onnx (see README contract)."),
-    robot_xml: Optional[Path] = typer.Option(None, "--robot-xml", help="MJCF with the G1 joint names (default: Menagerie G1)."),
-    factor_weights: Optional[Path] = typer.Option(
-        None, "--factor-weights", help="TOML/JSON co-occurrence table (default: falldata/sim/factor_weights.toml)."),
-    factor_settings: Optional[Path] = typer.Option(
-        None, "--factor-settings",
-        help="TOML/JSON overrides of factor settings, e.g. [sensor_noise] scale_range = [20, 50] "
-             "(fields: see each factor's config in falldata/sim/factors/; part of the config hash)."),
-    shard_size: int = typer.Option(16, "--shard-size", help="Episodes per Parquet shard."),
-    post_impact_s: float = typer.Option(
-        1.0, "--post-impact-s",
-        help="Seconds recorded after a fall's first non-foot contact (s, >= 0; the fall is confirmed "
-             "1 s after it, and the episode runs at least that long)."),
-    recovery_window_s: float = typer.Option(
-        4.0, "--recovery-window-s", help="Seconds after the last onset without impact that count as recovered."),
-    command_resample_s: float = typer.Option(
-        0.0, "--command-resample-s", help="Draw a new velocity command every this many seconds (0: one per episode)."),
-    executor: str = typer.Option("process", "--executor", help="process (local workers) or ray (one task per shard)."),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: start a local Ray)."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
-) -> None:
-    """Simulate perturbed G1 walking episodes and store them as a LeRobot-v3 dataset.
-
-    Each episode walks nominally for 1.0-2.5 s, then 1..K failure factors start. A non-foot
-    contact with the world is a fall when 1 s later the robot is down (pelvis < 0.45 m, tilt
-    > 60 deg, or resting on a non-foot part with the pelvis < 0.6 m); the episode then runs to
+    Each episode walks nominally for {warmup} s, then 1..K failure factors start. A non-foot
+    contact with the world is a fall when {window} s later the robot is down (pelvis < {low} m, tilt
+    > {tilt} deg, or resting on a non-foot part with the pelvis < {resting} m); the episode then runs to
     --post-impact-s after that contact. Otherwise the contact is a recorded event and the
     episode goes on; no fall within --recovery-window-s of the last onset = recovered.
 
@@ -95,16 +49,56 @@ def generate(
     (1 m/s kick, friction 0.05-0.2 for 0.2-0.5 s); obstacles or terrain 0-15 cm high;
     0-200 ms observation-to-action delay; PD gains 0.2-3x with a 0.1 m torso CoM offset.
 
-    Without --episodes or --falls, 32 episodes are generated.
-    """
-    from falldata.sim.config import EpisodeConfig
+    Without --episodes or --falls, {episodes} episodes are generated.
+    """.format(
+    warmup="{:.1f}-{:.1f}".format(*EPISODE.warmup_s), window=f"{FALL.window_s:g}", low=f"{FALL.min_pelvis_height_m:g}",
+    tilt=f"{math.degrees(FALL.max_tilt_rad):.0f}", resting=f"{FALL.resting_pelvis_height_m:g}",
+    episodes=DEFAULT_EPISODES,
+)
+
+
+@app.command(help=GENERATE_HELP)
+def generate(
+    out_dir: str = typer.Argument(
+        ..., help="Dataset directory or pyarrow filesystem URI (created, or resumed if it holds the same config)."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", help="Stop at this many episodes (falls + recoveries)."),
+    falls: Optional[int] = typer.Option(None, "--falls", help="Stop once this many episodes fell."),
+    factors: int = typer.Option(
+        GENERATE.max_factors, "--factors", help="Most failure factors combined in one trajectory, 1..3."),
+    seed: int = typer.Option(GENERATE.seed, "--seed", help="Base seed; episode i uses (seed, i) alone."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
+    mcap: int = typer.Option(0, "--mcap", help="Also export the first N episodes as MCAP into OUT_DIR/mcap/."),
+    policy: str = typer.Option(
+        GENERATE.policy, "--policy", help="Nominal policy: ppo, fastsac, or PATH.onnx (see README contract)."),
+    robot_xml: Optional[Path] = typer.Option(None, "--robot-xml", help="MJCF with the G1 joint names (default: Menagerie G1)."),
+    factor_weights: Optional[Path] = typer.Option(
+        None, "--factor-weights", help="TOML/JSON co-occurrence table (default: falldata/sim/factor_weights.toml)."),
+    factor_settings: Optional[Path] = typer.Option(
+        None, "--factor-settings",
+        help="TOML/JSON overrides of factor settings, e.g. \\[sensor_noise] scale_range = [20, 50] "
+             "(fields: see each factor's config in falldata/sim/factors/; part of the config hash)."),
+    shard_size: int = typer.Option(GENERATE.episodes_per_shard, "--shard-size", help="Episodes per Parquet shard."),
+    post_impact_s: float = typer.Option(
+        EPISODE.post_impact_s, "--post-impact-s",
+        help="Seconds recorded after a fall's first non-foot contact (s, >= 0; the fall is confirmed "
+             f"{FALL.window_s:g} s after it, and the episode runs at least that long)."),
+    recovery_window_s: float = typer.Option(
+        EPISODE.recovery_window_s, "--recovery-window-s",
+        help="Seconds after the last onset without impact that count as recovered."),
+    command_resample_s: float = typer.Option(
+        EPISODE.command_resample_s, "--command-resample-s",
+        help="Draw a new velocity command every this many seconds (0: one per episode)."),
+    executor: str = typer.Option("process", "--executor", help="process (local workers) or ray (one task per shard)."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: start a local Ray)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
     from falldata.generate import generate_dataset
 
     if episodes is None and falls is None:
-        episodes = 32
+        episodes = DEFAULT_EPISODES
     if mcap < 0:
-        _fail("--mcap must be >= 0")
-    summary = _run(
+        fail("--mcap must be >= 0")
+    summary = run(
         generate_dataset, out_dir, episodes=episodes, falls=falls, max_factors=factors, seed=seed,
         workers=workers, policy=policy, robot_xml=robot_xml, factor_weights=factor_weights,
         factor_settings=factor_settings, episodes_per_shard=shard_size, progress=progress and sys.stderr.isatty(),
@@ -112,25 +106,11 @@ def generate(
                                      command_resample_s=command_resample_s),
         executor=executor, ray_address=address,
     )
-    _print_summary(summary)
+    print_summary(summary)
     if mcap:
         if "://" in out_dir:
-            _fail("--mcap needs a local dataset directory; run export-mcap on a local copy")
-        _export_first(Path(out_dir), mcap)
-
-
-def _export_first(dataset_dir: Path, count: int, falls_first: bool = False) -> list[Path]:
-    """Export the first `count` episodes (falling ones first if `falls_first`) to DATASET/mcap/."""
-    from falldata.dataset.reader import open_dataset
-    from falldata.mcap.export import export_episodes_mcap
-
-    episodes = _run(open_dataset, dataset_dir).episodes()
-    if falls_first:
-        episodes = episodes.sort(["fell", "episode_index"], descending=[True, False])
-    paths = _run(export_episodes_mcap, dataset_dir, episodes["episode_index"].to_list()[:count])
-    for path in paths:
-        typer.echo(f"  wrote {path}")
-    return paths
+            fail("--mcap needs a local dataset directory; run export-mcap on a local copy")
+        export_first(Path(out_dir), mcap)
 
 
 @app.command("export-mcap")
@@ -143,7 +123,7 @@ def export_mcap(
     from falldata.mcap.export import export_episode_mcap
 
     out = out or dataset / "mcap" / f"episode_{episode:06d}.mcap"
-    path = _run(export_episode_mcap, dataset, episode, out)
+    path = run(export_episode_mcap, dataset, episode, out)
     typer.echo(f"wrote {path}")
 
 
@@ -155,25 +135,25 @@ def validate(
     """Check a dataset's manifests against schemas/ and its shards against their checksums."""
     from falldata.dataset.validate import validate_dataset
 
-    _run(validate_dataset, dataset, checksums)
+    run(validate_dataset, dataset, checksums)
     typer.echo(f"{dataset}: valid")
 
 
 @app.command()
 def label(
     dataset: Path = typer.Argument(..., help="Dataset directory."),
-    t1: str = typer.Option("max(2T/3, onset)", "--t1",
+    t1: str = typer.Option(DEFAULT_T1, "--t1",
                            help="End of the safe phase: a fraction of T (2T/3, 0.5T) or T-SECONDS, from the episode "
                                 "start (may precede the perturbation), or max(EXPR, onset): never before the first "
                                 "factor onset."),
-    t2: str = typer.Option("T-0.1", "--t2", help="Start of the falling phase, same forms (T-0.1 = 100 ms before "
+    t2: str = typer.Option(DEFAULT_T2, "--t2", help="Start of the falling phase, same forms (T-0.1 = 100 ms before "
                                                  "impact); t1 is clipped to t2."),
     name: str = typer.Option("default", "--name", help="Label set name, stored in DATASET/labels/NAME/."),
 ) -> None:
     """Segment each falling episode into safe (t <= t1), ambiguous, falling (t > t2); T = impact time."""
     from falldata.labels import label_dataset
 
-    summary = _run(label_dataset, dataset, t1, t2, name)
+    summary = run(label_dataset, dataset, t1, t2, name)
     counts = ", ".join(f"{k} {v}" for k, v in summary.counts.items())
     typer.echo(f"label set {summary.name!r} (t1={summary.t1}, t2={summary.t2}) -> {summary.path}\n  steps: {counts}")
 
@@ -192,8 +172,8 @@ def train_predictor_cmd(
     """Train the GRU fall predictor (Adam 1e-3, weight decay 1e-4) and export predictor.onnx."""
     from predictor.train import train_predictor
 
-    summary = _run(train_predictor, dataset, out, labels=labels, arch=arch, mask=mask, epochs=epochs, seed=seed,
-                   batch_size=batch_size, log=typer.echo)
+    summary = run(train_predictor, dataset, out, labels=labels, arch=arch, mask=mask, epochs=epochs, seed=seed,
+                  batch_size=batch_size, log=typer.echo)
     typer.echo(f"{summary.run_dir}: {summary.arch}, {summary.train_episodes} train / {summary.val_episodes} val "
                f"episodes, val loss {summary.val_loss:.4f}, {summary.sequences_per_s:.0f} sequences/s, "
                f"{summary.elapsed_s:.1f} s")
@@ -205,14 +185,14 @@ def eval_predictor_cmd(
     dataset: Path = typer.Argument(..., help="Dataset directory."),
     split: str = typer.Option("val", "--split", help="val (the run's validation episodes), train, or all."),
     threshold: float = typer.Option(0.5, "--threshold", help="Alarm threshold on fall_prob, in (0, 1]."),
-    safe_until: str = typer.Option("max(2T/3, onset)", "--safe-until",
+    safe_until: str = typer.Option(DEFAULT_T1, "--safe-until",
                                    help="Stable steps of a fall: t <= this boundary (label --t1 forms; a plain 2T/3 "
                                         "counts from the episode start, before the perturbation's onset)."),
 ) -> None:
     """FAR (false alarms on safe steps), lead time before impact, misses, per factor, threshold sweep."""
     from predictor.evaluate import eval_predictor
 
-    metrics = _run(eval_predictor, run_dir, dataset, split=split, threshold=threshold, safe_until=safe_until)
+    metrics = run(eval_predictor, run_dir, dataset, split=split, threshold=threshold, safe_until=safe_until)
     lead = metrics.get("lead_time_mean_s")
     typer.echo(
         f"FAR {100 * metrics['far']:.3f}% over {metrics['n_safe_steps']} safe steps; lead time "
@@ -234,8 +214,8 @@ def ablate_predictor_cmd(
     """The paper's predictor ablation (MLP vs GRU, masked vs unmasked, t2 choices) as a Markdown table."""
     from predictor.ablate import ablate_predictor
 
-    table = _run(ablate_predictor, dataset, out, epochs=epochs, seed=seed, batch_size=batch_size,
-                 threshold=threshold, log=typer.echo)
+    table = run(ablate_predictor, dataset, out, epochs=epochs, seed=seed, batch_size=batch_size,
+                threshold=threshold, log=typer.echo)
     typer.echo(table)
 
 
@@ -252,7 +232,7 @@ def view(
     """Watch an episode in Rerun: G1 meshes over sim time, scene, pelvis, contacts, torques, events, labels."""
     from falldata.view.viewer import view_episode
 
-    info = _run(view_episode, source, episode, save, connect, predictor, labels, spawn)
+    info = run(view_episode, source, episode, save, connect, predictor, labels, spawn)
     timings = ", ".join(f"{k} {v:.2f} s" for k, v in info["timings_s"].items() if isinstance(v, (int, float)))
     typer.echo(f"episode {info['episode_index']}: {info['steps']} steps ({info['duration_s']:.2f} s), "
                f"{len(info['entities'])} entities; {timings}" + (f"; wrote {save}" if save else ""))
@@ -267,7 +247,7 @@ def report(
     """One self-contained HTML report: counts, fall rate per factor, impact times/bodies, fall directions."""
     from falldata.view.report import build_report
 
-    path = _run(build_report, dataset, out, predictor)
+    path = run(build_report, dataset, out, predictor)
     typer.echo(f"wrote {path}")
 
 
@@ -286,8 +266,8 @@ def sample_init_cmd(
     """Initial states for protective episodes, restored and filtered for penetration and self-collision."""
     from falldata.protect.init_states import sample_init
 
-    manifest = _run(sample_init, dataset, out, predictor, stage, threshold, max_per_episode, states, seed,
-                    progress=sys.stderr.isatty())
+    manifest = run(sample_init, dataset, out, predictor, stage, threshold, max_per_episode, states, seed,
+                   progress=sys.stderr.isatty())
     counts = manifest["counts"]
     rejected = ", ".join(f"{k} {v}" for k, v in counts["rejected"].items())
     typer.echo(f"{out}: offered {counts['offered']}, kept {counts['kept']}, rejected {rejected}")
@@ -312,8 +292,8 @@ def eval_damage_cmd(
     from falldata.protect.eval_damage import eval_damage
 
     if limit is not None and limit < 1:
-        _fail("--limit must be positive")
-    result = _run(eval_damage, init_dir, controller, workers, limit, robot_xml, out, progress=sys.stderr.isatty())
+        fail("--limit must be positive")
+    result = run(eval_damage, init_dir, controller, workers, limit, robot_xml, out, progress=sys.stderr.isatty())
     typer.echo(result["table"])
     typer.echo(f"wrote {result['out_dir']}/damage.md, damage.json and trials.parquet ({result['n_states']} states)")
 
@@ -324,8 +304,8 @@ def simulate(
     protect: str = typer.Option(..., "--protect", help="Protective controller: PATH.onnx, damping or default-pose."),
     predictor: Path = typer.Option(..., "--predictor", help="Predictor run directory (its predictor.onnx streams)."),
     episodes: int = typer.Option(200, "--episodes", help="Perturbed episodes."),
-    factors: int = typer.Option(3, "--factors", help="Most failure factors per episode, 1..3."),
-    seed: int = typer.Option(0, "--seed"),
+    factors: int = typer.Option(GENERATE.max_factors, "--factors", help="Most failure factors per episode, 1..3."),
+    seed: int = typer.Option(GENERATE.seed, "--seed"),
     threshold: Optional[float] = typer.Option(None, "--threshold", help="Switch when fall_prob >= this, in (0, 1)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
 ) -> None:
@@ -333,9 +313,9 @@ def simulate(
     from falldata.protect.closed_loop import simulate_protect
 
     if episodes < 1:
-        _fail("--episodes must be positive")
-    stats = _run(simulate_protect, out_dir, predictor, protect, episodes=episodes, seed=seed, max_factors=factors,
-                 threshold=threshold, workers=workers, progress=sys.stderr.isatty(), log=typer.echo)
+        fail("--episodes must be positive")
+    stats = run(simulate_protect, out_dir, predictor, protect, episodes=episodes, seed=seed, max_factors=factors,
+                threshold=threshold, workers=workers, progress=sys.stderr.isatty(), log=typer.echo)
     typer.echo(
         f"engaged {stats['engaged']}/{stats['valid']} episodes; false activations {stats['false_activations']}/"
         f"{stats['twin_recovered']} recovered; falls caught before impact {stats['falls_protected_before_impact']}/"
@@ -349,26 +329,27 @@ def simulate(
 @app.command("train-policy")
 def train_policy_cmd(
     out: Path = typer.Option(..., "--out", help="Run directory (checkpoints, TensorBoard events, policy.onnx)."),
-    stage: int = typer.Option(1, "--stage", help="1: capsule colliders, random near-default falls; 2: mesh colliders, init set."),
+    stage: int = typer.Option(
+        ENV.stage, "--stage", help="1: capsule colliders, random near-default falls; 2: mesh colliders, init set."),
     init_dir: Optional[Path] = typer.Option(None, "--init", help="Stage 2: init-state set (falldata sample-init)."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Checkpoint (model_*.pt) to continue from, e.g. Stage I's."),
-    iterations: int = typer.Option(100, "--iterations", help="PPO iterations (one 40-step episode of every env each)."),
-    num_envs: int = typer.Option(64, "--envs", help="Parallel MuJoCo envs."),
+    iterations: int = typer.Option(
+        100, "--iterations", help=f"PPO iterations (one {ENV.episode_steps}-step episode of every env each)."),
+    num_envs: int = typer.Option(ENV.num_envs, "--envs", help="Parallel MuJoCo envs."),
     workers: int = typer.Option(1, "--workers", help="Processes stepping the envs."),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Wall-clock budget; stops at a checkpoint."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(ENV.seed, "--seed"),
     leg_waist_kd: float = typer.Option(
-        10.0, "--leg-waist-kd", min=0.0,
+        ENV.leg_waist_kd_nms_per_rad, "--leg-waist-kd", min=0.0,
         help="PD damping kd of the 15 leg and waist joints while the policy acts (N*m*s/rad; 10 = damping "
              "mode's). Every other gain stays the nominal walking policy's; the ONNX carries them all."),
 ) -> None:
     """Train the protective policy with PPO (rsl_rl, asymmetric actor-critic) and export its ONNX actor."""
-    from policy.config import EnvConfig
     from policy.train import train_policy
 
-    result = _run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
-                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes,
-                  env_config=EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd))
+    result = run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
+                 num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes,
+                 env_config=EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd))
     typer.echo(f"{result['run_dir']}: {result['iterations_done']} iterations, {result['env_steps']} env steps in "
                f"{result['wall_s']:.0f} s ({result['env_steps_per_s']:.0f}/s); actor: {result['onnx']}")
 
@@ -380,46 +361,11 @@ def demo(
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: all cores)."),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:
-    """The whole pipeline on small defaults: generate, label, train + evaluate the predictor, report,
-    initial states, damage baselines, MCAP export, closed-loop protection (damping as the protector)."""
-    from falldata.protect.closed_loop import simulate_protect
-    from falldata.protect.eval_damage import eval_damage
-    from falldata.generate import generate_dataset
-    from falldata.protect.init_states import sample_init
-    from falldata.labels import label_dataset
-    from falldata.view.report import build_report
-    from predictor.evaluate import eval_predictor
-    from predictor.train import train_predictor
+    """The whole pipeline on small defaults: generate (+ one fall as MCAP), label, train + evaluate the
+    predictor, report, initial states, damage baselines, closed-loop protection (damping as the protector)."""
+    from cli.demo import run_demo
 
-    tty = sys.stderr.isatty()
-    dataset, run = out_dir / "dataset", out_dir / "predictor"
-    summary = _run(generate_dataset, dataset, episodes=episodes, seed=seed, workers=workers, progress=tty)
-    _print_summary(summary, header="[1/8] generate")
-    _run(label_dataset, dataset)
-    typer.echo("[2/8] label: t1 = max(2T/3, onset), t2 = T - 0.1 s")
-    # Small data: small batches and more epochs than the paper's 5 x 4096 (see README).
-    train = _run(train_predictor, dataset, run, epochs=10, batch_size=32, seed=seed)
-    typer.echo(f"[3/8] train-predictor: {train.train_episodes} train / {train.val_episodes} val episodes, "
-               f"val loss {train.val_loss:.4f}")
-    metrics = _run(eval_predictor, run, dataset)
-    lead = metrics["lead_time_mean_s"]
-    typer.echo(f"[4/8] eval-predictor: FAR {100 * metrics['far']:.2f}%, lead time "
-               f"{'n/a' if lead is None else f'{lead:.2f} s'} over {metrics['n_falls']} validation falls")
-    report_path = _run(build_report, dataset, out_dir / "report.html", run)
-    typer.echo(f"[5/8] report: {report_path}")
-    init = out_dir / "init_states"
-    manifest = _run(sample_init, dataset, init, run, 2, 0.3, 4)
-    typer.echo(f"[6/8] sample-init: kept {manifest['counts']['kept']} of {manifest['counts']['offered']} states "
-               f"(threshold 0.3)")
-    damage = _run(eval_damage, init, ["nominal", "default-pose", "damping"], workers, 32)
-    typer.echo("[7/8] eval-damage (first 32 states):\n" + damage["table"])
-    paths = _export_first(dataset, 1, falls_first=True)
-    typer.echo(f"[8/8] export-mcap: {paths[0]} (falldata view {paths[0]})")
-    stats = _run(simulate_protect, out_dir / "closed_loop", run, "damping", episodes=16, seed=seed + 1,
-                 threshold=0.3, workers=workers, log=lambda *_: None)
-    typer.echo(f"closed loop (damping on detection, 16 episodes): engaged {stats['engaged']}, false activations "
-               f"{stats['false_activations']}/{stats['twin_recovered']} recovered, falls caught before impact "
-               f"{stats['falls_protected_before_impact']}/{stats['twin_falls']}")
+    run_demo(out_dir, episodes=episodes, workers=workers, seed=seed)
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -18,10 +18,10 @@ import pytest
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
-from falldata.mcap.export import (
-    METADATA_NAME, TOPIC_EVENTS, TOPIC_SCENE, TOPIC_TF, default_mcap_path, export_episode_mcap,
-    export_episodes_mcap, heightfield_mesh, read_episode_mcap, trip_entity,
-)
+from falldata.mcap.export import export_episode_mcap, export_episodes_mcap
+from falldata.mcap.read import read_episode_mcap
+from falldata.mcap.scene import heightfield_mesh, trip_entity
+from falldata.mcap.schema import METADATA_NAME, TOPIC_EVENTS, TOPIC_SCENE, TOPIC_TF, default_mcap_path
 
 STEP_NS = 20_000_000
 JSON_TOPICS = ("/joint_states", "/contact_forces", "/pelvis", "/events", "/episode")

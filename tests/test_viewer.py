@@ -28,7 +28,8 @@ from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
 from falldata.labels import DEFAULT_T1, DEFAULT_T2, frame_labels, label_dataset, open_labels, parse_boundary
 from falldata.mcap.export import export_episode_mcap
-from falldata.view.viewer import _mujoco_robot, load_robot_view, view_episode
+from falldata.view.meshes import _mujoco_robot, load_robot_view
+from falldata.view.viewer import view_episode
 
 STEP_NS = 20_000_000
 

@@ -1,1 +1,5 @@
-"""Episodes as MCAP files (Foxglove schemas) that third-party readers open."""
+"""Episodes as MCAP files (Foxglove schemas) that third-party readers open.
+
+schema (format, topics, JSON Schemas, file names), scene (floor and foot-trip geometry),
+poses (quaternions, /tf pose chaining), export (the writer), read (validation and decoding).
+"""

@@ -9,6 +9,8 @@ Sections, in order:
     impact          impact-time and impact-body distributions
     direction       pelvis roll/pitch at the impact step: polar plot and roll-pitch map
                     (cf. the paper's "improvement ... at various roll and pitch angles")
+    confirmation    pelvis height at the end of each fall's confirmation window, and the
+                    lowest pelvis height after each contact the robot recovered from
     predictor       with --predictor RUN: RUN/eval/metrics.json, FAR-vs-lead-time sweep
                     and lead-time histogram; a note instead where the run has no eval yet
 
