@@ -1,12 +1,14 @@
 # Quick start: `make demo` (generate + summarise a small dataset), `make test`.
 # Both create .venv/ and install everything through `make install` on first use.
+# bash for `set -o pipefail` in the install recipe.
+SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: install system-deps demo test bench clean
+.PHONY: install system-deps demo test bench check-lerobot clean
 
 install: $(STAMP)
 
@@ -17,7 +19,9 @@ $(STAMP): pyproject.toml Makefile
 	$(PIP) install -q torch==2.13.0
 	# holosoma ships the pretrained ONNX walking policies; its heavy runtime deps are not needed.
 	$(PIP) install -q --no-deps holosoma-inference==0.1.3
-	$(PIP) install -q -e '.[test,ray]'
+	# pip then lists holosoma's missing runtime deps as conflicts: expected, so those lines are
+	# filtered out (every other line and pip's exit status are kept).
+	set -o pipefail; $(PIP) install -q -e '.[test,ray]' 2>&1 | awk -f scripts/drop_holosoma_conflicts.awk
 	touch $(STAMP)
 
 demo: install
@@ -39,5 +43,10 @@ test: install system-deps
 bench: install
 	$(PY) bench/generate.py
 
+# LeRobot compatibility: lerobot's own LeRobotDataset reads a freshly generated dataset.
+# Builds its own venv (.venv-lerobot, pinned lerobot; not part of `make test`), see the script.
+check-lerobot: install
+	scripts/check_lerobot.sh
+
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) .venv-lerobot build *.egg-info
