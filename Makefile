@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: install system-deps demo test bench check-lerobot clean
+.PHONY: install system-deps demo test test-unit bench check-lerobot clean
 
 install: $(STAMP)
 
@@ -39,6 +39,11 @@ system-deps:
 
 test: install system-deps
 	$(PY) -m pytest
+
+# The fast layer alone (pure functions and constructed scenes, under a minute); skip the
+# integration layer locally with `pytest -m "not integration"`.
+test-unit: install
+	$(PY) -m pytest -m unit
 
 bench: install
 	$(PY) bench/generate.py

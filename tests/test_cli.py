@@ -64,6 +64,7 @@ def test_bad_options(tmp_path, args, pattern):
     assert not out.exists()
 
 
+@pytest.mark.unit
 def test_malformed_mjcf_and_onnx(tmp_path):
     out = tmp_path / "out"
     bad_xml = tmp_path / "bad.xml"
@@ -121,6 +122,7 @@ def test_read_only_and_full_output_directory(tmp_path):
         subprocess.run(["umount", str(full)], check=False)
 
 
+@pytest.mark.unit
 def test_help_explains_units_and_ranges():
     result = _invoke("generate", "--help")
     assert result.exit_code == 0

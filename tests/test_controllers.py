@@ -262,6 +262,7 @@ def _onnx(path, n_in: int, n_out: int = 29, metadata: dict | None = None, bias: 
     return path
 
 
+@pytest.mark.unit
 def test_onnx_controller_with_the_wrong_input_size_is_refused(tmp_path):
     with pytest.raises(FalldataError, match=f"input of size {PROTECTIVE_OBS_DIM}"):
         OnnxController(_onnx(tmp_path / "nominal_sized.onnx", 100))

@@ -48,6 +48,7 @@ def _settled(model, steps: int = 400):
 
 
 # -- contact force, impulse ---------------------------------------------------------------------
+@pytest.mark.unit
 def test_resting_box_contact_force_and_impulse_are_its_weight():
     mass = 2.0
     model = _model(FLOOR + _box(0.1, mass))
@@ -62,6 +63,7 @@ def test_resting_box_contact_force_and_impulse_are_its_weight():
     assert m.n_sim_steps == 50
 
 
+@pytest.mark.unit
 def test_dropped_box_landing_impulse_is_bounded_by_its_momentum():
     mass, height = 2.0, 0.5
     model = _model(FLOOR + _box(0.1 + height, mass))
@@ -77,6 +79,7 @@ def test_dropped_box_landing_impulse_is_bounded_by_its_momentum():
     assert m.max_contact_force_n * DT == pytest.approx(m.max_step_ground_impulse_ns)   # one link only
 
 
+@pytest.mark.unit
 def test_cumulative_impulse_of_a_resting_box_is_its_weight_times_the_time():
     mass, steps = 3.0, 120
     model = _model(FLOOR + _box(0.1, mass))
@@ -99,6 +102,7 @@ def test_cumulative_impulse_of_a_resting_box_is_its_weight_times_the_time():
     assert acc.metrics().cumulative_ground_impulse_ns == pytest.approx(3 * mass * G * 10 * DT, rel=0.01)
 
 
+@pytest.mark.unit
 def test_cumulative_impulse_of_a_dropped_box_balances_gravity_over_the_trial():
     # From rest to rest, the ground's (upward) impulse cancels gravity's m*g*t: the landing
     # spike counts in full, unlike the single-step J_step.
@@ -146,6 +150,7 @@ def _pendulums(n: int) -> mujoco.MjModel:
     return _model(body, actuators=motors)
 
 
+@pytest.mark.unit
 def test_pendulum_driven_into_its_limit():
     model = _pendulums(2)
     data = mujoco.MjData(model)
@@ -227,6 +232,7 @@ def _names(model, contacts) -> set[frozenset]:
     return {frozenset(model.geom(int(g)).name for g in pair) for pair in contacts.geom}
 
 
+@pytest.mark.unit
 def test_adjacent_link_overlap_is_excluded():
     model = _chain(with_third=False)
     data = mujoco.MjData(model)
@@ -240,6 +246,7 @@ def test_adjacent_link_overlap_is_excluded():
     assert m.max_self_contact_force_n == 0.0
 
 
+@pytest.mark.unit
 def test_non_adjacent_link_overlap_counts():
     model = _chain(with_third=True)
     data = mujoco.MjData(model)
@@ -254,6 +261,7 @@ def test_non_adjacent_link_overlap_counts():
     assert m.max_self_contact_force_n == pytest.approx(np.linalg.norm(contacts.force_world_n[g13], axis=1).max())
 
 
+@pytest.mark.unit
 def test_adjacency_matrix_is_parent_child_only():
     model = _chain(with_third=True)
     adj = adjacent_bodies(model)
@@ -263,6 +271,7 @@ def test_adjacency_matrix_is_parent_child_only():
     assert not adj[0, link1]                             # the world/ground is adjacent to nothing
 
 
+@pytest.mark.unit
 def test_protected_geom_on_the_floor_is_an_illegal_contact():
     model = _model(FLOOR + _box(0.1, name="head") + _box(0.1, name="foot", x=1.0))
     data = _settled(model, 100)
@@ -278,6 +287,7 @@ def test_protected_geom_on_the_floor_is_an_illegal_contact():
     assert not unprotected.metrics().illegal_contact
 
 
+@pytest.mark.unit
 def test_illegal_contact_events_count_separate_collisions():
     model = _model(FLOOR + _box(0.3, name="head"))
     data = mujoco.MjData(model)
@@ -291,6 +301,7 @@ def test_illegal_contact_events_count_separate_collisions():
 
 
 # -- summary, errors ---------------------------------------------------------------------------
+@pytest.mark.unit
 def test_summarise_gives_mean_std_and_illegal_share():
     model = _model(FLOOR + _box(0.1))
     data = _settled(model)
@@ -311,6 +322,7 @@ def test_summarise_gives_mean_std_and_illegal_share():
     assert summarise(trials[:1])["max_contact_force_n"]["std"] == 0.0
 
 
+@pytest.mark.unit
 def test_bad_use_is_a_falldata_error():
     model = _model(FLOOR + _box(0.1))
     with pytest.raises(FalldataError, match="no geom named"):
@@ -321,6 +333,7 @@ def test_bad_use_is_a_falldata_error():
         summarise([])
 
 
+@pytest.mark.unit
 def test_paired_difference_interval_covers_a_known_shift_and_is_tighter_than_unpaired():
     rng = np.random.default_rng(3)
     severity = rng.normal(3000.0, 1000.0, 500)             # per-state severity, shared by both controllers

@@ -52,6 +52,7 @@ def _rot2(angle: float) -> np.ndarray:
 # Sampling ranges: the paper's table
 # ------------------------------------------------------------------------------------
 
+@pytest.mark.unit
 def test_sampled_parameters_cover_the_paper_ranges():
     rng = np.random.default_rng(0)
     n = 3000
@@ -102,6 +103,7 @@ def test_external_force_changes_pelvis_velocity_by_heading_rotated_vector(robot,
     assert np.hypot(*realized["delta_world_m_s"]) == pytest.approx(np.hypot(1.5, 0.5), abs=1e-12)
 
 
+@pytest.mark.unit
 def test_heading_rotation_is_the_yaw_of_a_tilted_base():
     for yaw in (-3.0, -1.0, 0.0, 0.5, 2.9):
         for pitch in (0.0, 0.4, -0.6):
@@ -190,6 +192,7 @@ def _foot_travel_m(robot, policy, friction, seed_index):
     return float(np.linalg.norm(positions[1] - positions[0])), res
 
 
+@pytest.mark.unit
 def test_foot_slip_slides_the_foot_while_friction_is_low_then_restores_it(robot, policy):
     """The paper's 1 m/s kick on a slippery patch slides the foot >= 5 cm; on the foot's own
     friction the same kick is a scuff."""
@@ -201,6 +204,7 @@ def test_foot_slip_slides_the_foot_while_friction_is_low_then_restores_it(robot,
     assert res.valid
 
 
+@pytest.mark.unit
 def test_foot_slip_friction_is_part_of_the_restored_model(robot):
     """A state inside the slip window replays on the slippery model, one after it on the pristine one."""
     from falldata.sim.restore import episode_model
@@ -225,6 +229,7 @@ def test_stance_foot_is_the_loaded_one(robot, default_q, helpers, lifted):
     assert stance_foot(helpers.context(robot, model, data)) == 1 - lifted
 
 
+@pytest.mark.unit
 def test_stance_foot_is_none_when_airborne(robot, default_q, helpers):
     model, data = helpers.standing(robot, default_q, height_m=1.2)
     ctx = helpers.context(robot, model, data)
@@ -269,6 +274,7 @@ def test_foot_trip_samples_are_in_range():
     assert bumps.min() >= 0.0 and bumps.max() <= 1.0
 
 
+@pytest.mark.unit
 def test_foot_trip_places_colliding_boxes_ahead_along_the_walking_direction(robot, default_q, helpers):
     obstacles = [
         {"height_m": 0.15, "depth_m": 0.1, "width_m": 0.5, "distance_ahead_m": 0.4, "lateral_m": 0.1},
@@ -331,6 +337,7 @@ def _drop(robot, default_q, model, data, xy, yaw, z_offset, steps, geom):
     return touching, float(np.mean(data.xpos[robot.foot_body_ids, 2]))
 
 
+@pytest.mark.unit
 def test_robot_collides_with_and_stands_on_a_trip_box(robot, default_q, helpers):
     """A box 12 cm high under both feet: contacts appear, and the robot ends up standing 12 cm higher."""
     height = 0.12
@@ -369,6 +376,7 @@ def _ray_height(model, data, xy) -> float:
     return 1.0 - dist
 
 
+@pytest.mark.unit
 def test_foot_trip_heightfield_raises_the_terrain_ahead(robot, default_q, helpers):
     rng = np.random.default_rng(5)
     params = None
@@ -423,6 +431,7 @@ def test_recorded_trip_geometry_rebuilds_the_same_model(robot, default_q, helper
     assert changed >= 3          # and the geometry really differs from the pristine model
 
 
+@pytest.mark.unit
 def test_foot_trip_enforces_a_minimum_walking_speed():
     trip = FootTrip()
     np.testing.assert_allclose(trip.adjust_command({}, np.zeros(3)), [0.4, 0.0, 0.0])
@@ -506,6 +515,7 @@ def _qpos_qvel(model, data, state) -> np.ndarray:
     return np.concatenate([data.qpos, data.qvel])
 
 
+@pytest.mark.unit
 def test_system_delay_only_from_its_onset(robot, policy):
     """Before the onset the target reaches ctrl at the next sim step; no latency is recorded."""
     spec = EpisodeSpec(0, 0, np.array([[0.5, 0.0, 0.0]]), float("inf"), 0.0, 0.5,
@@ -528,6 +538,7 @@ def test_system_delay_only_from_its_onset(robot, policy):
 # Dynamics mismatch
 # ------------------------------------------------------------------------------------
 
+@pytest.mark.unit
 def test_dynamics_mismatch_scales_pd_torque(robot, default_q, helpers, policy):
     rng = np.random.default_rng(2)
     params = {"stiffness_scale": 2.3, "damping_scale": 0.45, "com_direction_rad": 0.8, "com_offset_m": 0.1}
@@ -564,6 +575,7 @@ def test_dynamics_mismatch_scales_pd_torque(robot, default_q, helpers, policy):
     np.testing.assert_allclose(robot.model.actuator_gainprm[:, 0], kp, rtol=1e-12)
 
 
+@pytest.mark.unit
 def test_dynamics_mismatch_torque_is_still_clipped_at_the_joint_limit(robot, default_q, helpers):
     model, data = helpers.standing(robot, default_q)
     DynamicsMismatch().on_onset(helpers.context(robot, model, data),
@@ -610,6 +622,7 @@ def _noise_params(scale, imu_ang_vel=0.0, imu_gravity=0.0, tilt_bias=0.0, tilt_a
             "imu_gravity_noise": imu_gravity, "imu_tilt_bias_rad": tilt_bias, "imu_tilt_axis_rad": tilt_axis}
 
 
+@pytest.mark.unit
 def test_sensor_noise_1x_is_the_shipped_policies_own_training_noise(policy):
     """holosoma's G1 policies were trained with joint pos 0.01 rad, joint vel 0.1 rad/s, no IMU noise."""
     from falldata.contracts.walking import NominalPolicy, _training_noise
@@ -641,6 +654,7 @@ def _noise_samples(ctx, params, true, n=3000):
     return {name: np.array(v) for name, v in noise.items()}
 
 
+@pytest.mark.unit
 def test_sensor_noise_is_bounded_uniform_at_scale_times_training_level(robot, default_q, helpers):
     scale, imu_ang_vel, imu_gravity = 6.5, 0.05, 0.01
     model, data = helpers.standing(robot, default_q)
@@ -683,6 +697,7 @@ def test_imu_tilt_bias_rotates_gravity_by_a_constant_angle(robot, default_q, hel
                                atol=1e-9)                                                # about that axis
 
 
+@pytest.mark.unit
 def test_sensor_noise_reaches_the_policy_input_only_after_onset(robot, policy):
     """In the simulator: the observation the policy saw vs the recorded true state."""
     from falldata.contracts.walking import DOF_VEL_SCALE, OBS_SLICES
@@ -827,6 +842,7 @@ def test_malformed_or_unknown_factor_files_raise(tmp_path, raw, match):
         load_table(path)
 
 
+@pytest.mark.unit
 def test_unreadable_weight_files_raise(tmp_path):
     bad_toml = tmp_path / "w.toml"
     bad_toml.write_text("[count_weights\n1 = 0.3\n")
@@ -837,6 +853,7 @@ def test_unreadable_weight_files_raise(tmp_path):
             load_table(path)
 
 
+@pytest.mark.unit
 def test_tables_that_cannot_draw_their_count_raise(tmp_path):
     """Only one factor has weight but 3 distinct factors are requested."""
     raw = _table_dict(count_weights={"3": 1.0})
@@ -852,6 +869,7 @@ def test_tables_that_cannot_draw_their_count_raise(tmp_path):
         table.draw(np.random.default_rng(0), 1)
 
 
+@pytest.mark.unit
 def test_factor_settings_override_ranges_and_refuse_unknown_fields(tmp_path):
     from falldata.sim.factors import factor_settings, make_factor
     from falldata.generate import load_factor_settings

@@ -31,6 +31,7 @@ def _feed(confirmer, start_s, states):
     return verdict, len(states)
 
 
+@pytest.mark.unit
 def test_a_deep_dip_that_comes_back_is_not_a_fall():
     """Seen in real episodes: pelvis 0.37 m or 70 deg of tilt after a knee contact, standing 1 s later."""
     c = FallConfirmer()
@@ -57,6 +58,7 @@ def test_down_at_the_end_of_the_window_is_a_fall_at_the_first_contact(state, rea
     assert c.fall.time_s == pytest.approx(601 * SIM_DT_S)     # T is the contact, not the confirmation
 
 
+@pytest.mark.unit
 def test_up_only_at_the_last_instant_is_still_a_fall():
     """A robot thrashing on the ground, momentarily upright at the window's end: down 0.1 s before it."""
     c = FallConfirmer()
@@ -70,6 +72,7 @@ def test_up_only_at_the_last_instant_is_still_a_fall():
     assert _feed(c2, 1.5, states)[0] == "recovered"
 
 
+@pytest.mark.unit
 def test_leaning_on_an_obstacle_while_standing_is_not_resting_on_it():
     c = FallConfirmer()
     c.open(sim_step=100, sim_dt_s=SIM_DT_S, body="left_knee_link", geom=None)
@@ -77,6 +80,7 @@ def test_leaning_on_an_obstacle_while_standing_is_not_resting_on_it():
     assert verdict == "recovered"
 
 
+@pytest.mark.unit
 def test_a_later_contact_opens_its_own_window():
     c = FallConfirmer()
     c.open(sim_step=200, sim_dt_s=SIM_DT_S, body="left_ankle_pitch_link", geom=None)
@@ -87,6 +91,7 @@ def test_a_later_contact_opens_its_own_window():
     assert c.fall.time_s == pytest.approx(2.5) and c.fall.body == "pelvis"
 
 
+@pytest.mark.unit
 def test_pelvis_tilt_is_the_angle_of_the_pelvis_z_axis():
     quat = np.zeros(4)
     mujoco.mju_axisAngle2Quat(quat, np.array([0.6, 0.8, 0.0]), 1.1)
@@ -137,6 +142,7 @@ def _rollout(robot, default_q, pose=None, gain=1.0, seconds=2.5, obstacle=None):
     return confirmer, np.array(heights)
 
 
+@pytest.mark.unit
 def test_a_shank_graze_that_recovers(robot, policy):
     """In the simulator, the walking policy standing: a box brushes the front of the left shank
     for 0.1 s at t = 1 s, then is gone. A recovered episode with one contact event."""
@@ -175,6 +181,7 @@ def test_a_shank_graze_that_recovers(robot, policy):
     assert res.frames["privileged.root_pos"][-1, 2] > 0.7
 
 
+@pytest.mark.unit
 def test_a_kneel_that_becomes_a_fall(robot, default_q):
     """Leg PD at 15% of its gains: the robot sags onto a knee, then over."""
     confirmer, heights = _rollout(robot, default_q, gain=0.15, seconds=2.5)
@@ -184,6 +191,7 @@ def test_a_kneel_that_becomes_a_fall(robot, default_q):
     assert heights[-1] < 0.45
 
 
+@pytest.mark.unit
 def test_a_trip_onto_the_hands_is_a_fall_at_the_hand_contact(robot, default_q):
     """Bent forward with the arms reaching down: the hands touch first, then the robot goes down."""
     def bent_over(robot, data):

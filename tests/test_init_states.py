@@ -26,6 +26,7 @@ from falldata.sim.restore import episode_model, mismatch_gain_scale, restore_ste
 from falldata.sim.simulator import reset_pose
 
 
+@pytest.mark.unit
 def test_validity_filter_on_constructed_states(robot, policy):
     model, adjacent = robot.model, adjacent_bodies(robot.model)
     data = mujoco.MjData(model)
@@ -184,6 +185,7 @@ def _mismatch_set(robot, default_q, out):
     return open_init_states(out)
 
 
+@pytest.mark.unit
 def test_init_rows_carry_the_mismatch_gain_scales(robot, default_q, tmp_path):
     states = _mismatch_set(robot, default_q, tmp_path / "mm").states()
     assert states["stiffness_scale"].tolist() == [0.5, 1.0] and states["damping_scale"].tolist() == [2.0, 1.0]
@@ -214,6 +216,7 @@ def test_restored_mismatch_state_keeps_its_gain_scale_under_the_controller(robot
     assert a != pytest.approx(b, rel=1e-3)
 
 
+@pytest.mark.unit
 def test_state_that_does_not_restore_is_refused(robot):
     with pytest.raises(FalldataError, match="does not restore"):
         restore_step(robot.model, np.zeros(10))

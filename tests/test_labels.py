@@ -64,6 +64,7 @@ def test_parse_boundary_rejects_anything_else(expr):
         parse_boundary(expr)
 
 
+@pytest.mark.unit
 def test_boundary_order_is_checked_when_it_cannot_depend_on_T():
     with pytest.raises(FalldataError, match="after"):
         check_order(parse_boundary("T-0.1"), parse_boundary("T-0.2"))
@@ -72,6 +73,7 @@ def test_boundary_order_is_checked_when_it_cannot_depend_on_T():
     check_order(parse_boundary("2T/3"), parse_boundary("T-0.1"))     # mixed: resolved per episode
 
 
+@pytest.mark.unit
 def test_default_segments_start_at_the_right_frames():
     # T = 3.0 s: t1 = 2.0 s (frame 100), t2 = 2.9 s (frame 145), impact frame 150.
     labels = frame_labels(180, FPS, "fall", 3.0, parse_boundary("2T/3"), parse_boundary("T-0.1"))
@@ -79,6 +81,7 @@ def test_default_segments_start_at_the_right_frames():
     assert segments(labels) == {SAFE: [0, 100], AMBIGUOUS: [101, 145], FALLING: [146, 150], EXCLUDED: [151, 179]}
 
 
+@pytest.mark.unit
 def test_decimal_boundaries_land_on_the_frame_they_name():
     # T - 0.1 = 3.74 s exactly on frame 187 (float: 3.84 - 0.1 = 3.7399999999999998): still ambiguous.
     labels = frame_labels(220, FPS, "fall", 3.84, parse_boundary("0.5T"), parse_boundary("T-0.1"))
@@ -88,6 +91,7 @@ def test_decimal_boundaries_land_on_the_frame_they_name():
     assert segments(labels) == {SAFE: [0, 171], AMBIGUOUS: [172, 181], FALLING: [182, 191], EXCLUDED: [192, 219]}
 
 
+@pytest.mark.unit
 def test_single_boundary_and_short_falls():
     labels = frame_labels(100, FPS, "fall", 1.0, parse_boundary("2T/3"), parse_boundary("2T/3"))
     assert segments(labels) == {SAFE: [0, 33], FALLING: [34, 50], EXCLUDED: [51, 99]}
@@ -96,6 +100,7 @@ def test_single_boundary_and_short_falls():
     assert segments(labels) == {SAFE: [0, 5], FALLING: [6, 10], EXCLUDED: [11, 29]}
 
 
+@pytest.mark.unit
 def test_default_t1_is_never_before_the_onset():
     b1, b2 = parse_boundary(DEFAULT_T1), parse_boundary(DEFAULT_T2)
     # T = 3.0 s, onset 2.5 s > 2T/3 = 2.0 s: safe until the onset (frame 125), not frame 100.
@@ -113,6 +118,7 @@ def test_default_t1_is_never_before_the_onset():
     assert segments(labels) == {SAFE: [0, 125], FALLING: [126, 150], EXCLUDED: [151, 179]}
 
 
+@pytest.mark.unit
 def test_onset_after_t2_clips_t1_to_t2_and_keeps_the_falling_window():
     b1, b2 = parse_boundary(DEFAULT_T1), parse_boundary(DEFAULT_T2)
     for onset in (2.95, 3.4):                  # after T - 0.1 s, and after the impact itself
@@ -127,6 +133,7 @@ def test_onset_after_t2_clips_t1_to_t2_and_keeps_the_falling_window():
         assert t1_s <= t2_s <= T and t1_s >= min(onset, t2_s) - 1e-12
 
 
+@pytest.mark.unit
 def test_recovered_are_safe_and_invalid_are_excluded():
     b1, b2 = parse_boundary("2T/3"), parse_boundary("T-0.1")
     assert (frame_labels(300, FPS, "recovered", None, b1, b2) == SAFE).all()

@@ -207,6 +207,7 @@ def test_scene_has_floor_and_trip_geometry(exported):
         assert len(entity["triangles"]) == (1 if geometry["heightfield"] else 0)
 
 
+@pytest.mark.unit
 def test_trip_boxes_become_cubes():
     import foxglove.messages as fm
 
@@ -227,6 +228,7 @@ def test_trip_boxes_become_cubes():
     assert (cubes[0].pose.orientation.w, cubes[0].pose.orientation.z) == pytest.approx((0.9238795, 0.3826834))
 
 
+@pytest.mark.unit
 def test_heightfield_mesh_matches_mujoco_heightfield(robot):
     """Vertices of the triangle mesh lie on MuJoCo's heightfield surface (ray cast from above)."""
     from falldata.sim.factors.foot_trip import _smooth_bumps, apply_trip_geometry
@@ -320,6 +322,7 @@ def test_corrupted_byte_fails_crc(falling, tmp_path):
         read_episode_mcap(bad)
 
 
+@pytest.mark.unit
 def test_text_file_and_missing_file_are_rejected(tmp_path):
     text = tmp_path / "notes.mcap"
     text.write_text("this is not an MCAP file\n" * 10)

@@ -83,6 +83,7 @@ def test_feature_vector_and_sources(dataset_dir):
     np.testing.assert_allclose(rebuilt[:n], seqs.features_of(0), atol=1e-6)
 
 
+@pytest.mark.unit
 def test_split_is_by_episode_deterministic_and_80_20():
     episodes = np.arange(100, 150)
     train, val = split_episodes(episodes, seed=7)
@@ -96,12 +97,14 @@ def test_split_is_by_episode_deterministic_and_80_20():
         split_episodes(np.array([4]), seed=0)
 
 
+@pytest.mark.unit
 def test_targets_masking_and_no_mask():
     labels = np.array([SAFE, SAFE, AMBIGUOUS, AMBIGUOUS, FALLING, EXCLUDED], dtype=np.int8)
     np.testing.assert_array_equal(targets(labels, True), [0, 0, IGNORE, IGNORE, 1, IGNORE])
     np.testing.assert_array_equal(targets(labels, False), [0, 0, 1, 1, 1, IGNORE])
 
 
+@pytest.mark.unit
 def test_chunks_cover_every_step_once_with_bounded_padding():
     rng = np.random.default_rng(0)
     lengths = rng.integers(5, 40, size=23)
@@ -208,6 +211,7 @@ def _prediction(probs, impact, safe_until_fraction=2 / 3, factors=()):
     return EpisodePrediction(0, probs, stable, counted, impact, t, tuple(factors))
 
 
+@pytest.mark.unit
 def test_far_and_lead_time_on_constructed_predictions():
     recovered = np.zeros(100)
     recovered[[10, 11, 50]] = 0.9                           # 3 false alarms in 100 stable steps
@@ -342,6 +346,7 @@ def _relabelled_other_dataset(tmp_path, dataset_dir):
     return other
 
 
+@pytest.mark.unit
 def test_thread_governor_follows_the_faster_thread_count():
     from predictor.threads import ThreadGovernor
 

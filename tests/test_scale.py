@@ -61,6 +61,7 @@ def test_fsspec_filesystem_dataset_identical_to_local(local_reference):
     assert _frames(remote).equals(_frames(open_dataset(local_reference)))
 
 
+@pytest.mark.unit
 def test_ray_missing_gives_clear_message(monkeypatch, tmp_path):
     import builtins
 

@@ -387,6 +387,7 @@ def test_truncated_mcap(episode, tmp_path):
     assert not list(tmp_path.glob("*.rrd*"))
 
 
+@pytest.mark.unit
 def test_not_an_mcap_file(tmp_path):
     bad = tmp_path / "notes.mcap"
     bad.write_text("not a recording\n")
@@ -395,6 +396,7 @@ def test_not_an_mcap_file(tmp_path):
     assert "not an MCAP file" in one_line_error(excinfo)
 
 
+@pytest.mark.unit
 def test_mcap_that_is_not_a_falldata_episode(tmp_path):
     from mcap.writer import Writer
 
@@ -473,6 +475,7 @@ _FACES = [(0, 2, 1), (1, 2, 7), (0, 1, 5), (0, 5, 3), (0, 3, 6), (0, 6, 2), (3, 
           (1, 4, 5), (2, 6, 4), (2, 4, 7)]
 
 
+@pytest.mark.unit
 def test_stl_meshes_match_mujocos_compiled_meshes(tmp_path):
     """The numpy STL path places vertices exactly where MuJoCo's compile does (scale, refpos, refquat, frames)."""
     _write_binary_stl(tmp_path / "m" / "part.stl", _VERTICES, _FACES)
@@ -492,6 +495,7 @@ def test_stl_meshes_match_mujocos_compiled_meshes(tmp_path):
             np.testing.assert_allclose(a.quat_wxyz, b.quat_wxyz)
 
 
+@pytest.mark.unit
 def test_other_mesh_formats_use_mujocos_compile(tmp_path):
     lines = [f"v {x} {y} {z}" for x, y, z in _VERTICES] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in _FACES]
     (tmp_path / "m").mkdir()

@@ -17,10 +17,14 @@ falldata.protect.init_states stores each init state's history in this layout.
 
 from __future__ import annotations
 
-import mujoco
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from falldata.contracts.attitude import projected_gravity, roll_pitch
+
+if TYPE_CHECKING:
+    import mujoco
 
 PROTECTIVE_FRAME_TERMS = (
     ("roll_pitch", 2), ("base_ang_vel", 3), ("projected_gravity", 3),
