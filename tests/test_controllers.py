@@ -15,7 +15,8 @@ from falldata.protect.controllers import (
 from falldata.protect.rollout import rollout_protective_episode
 from falldata.contracts.protective import PROTECTIVE_HISTORY, PROTECTIVE_OBS_DIM
 from falldata.sim.pd import GainScale, PdCommand, actuator_ids, apply_pd_command, nominal_gains
-from falldata.damage.metrics import DamageAccumulator, DamageLayout, format_table, summarise
+from falldata.damage.metrics import DamageAccumulator, DamageLayout
+from falldata.damage.tables import format_table, summarise
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC

@@ -8,9 +8,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from falldata.damage.metrics import (
-    DamageAccumulator, DamageLayout, adjacent_bodies, contact_forces, format_table, paired_difference, summarise,
-)
+from falldata.damage.metrics import DamageAccumulator, DamageLayout, adjacent_bodies, contact_forces
+from falldata.damage.tables import format_table, paired_difference, summarise
 from falldata.errors import FalldataError
 
 G = 9.81

@@ -23,9 +23,8 @@ import pyarrow as pa
 
 from falldata.protect.controllers import check_controller_name, make_controller
 from falldata.protect.rollout import rollout_protective_episode
-from falldata.damage.metrics import (
-    TABLE_COLUMNS, DamageAccumulator, DamageLayout, format_paired_table, format_table, paired_difference, summarise,
-)
+from falldata.damage.tables import TABLE_COLUMNS, format_paired_table, format_table, paired_difference, summarise
+from falldata.damage.metrics import DamageAccumulator, DamageLayout
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
 from falldata.errors import FalldataError
 from falldata.protect.init_states import open_init_states, state_gain_scales

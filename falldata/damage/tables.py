@@ -1,0 +1,89 @@
+"""Many trials of fall damage: the paper's table (mean ± std per metric), paired differences
+between controllers on the same states (bootstrap interval), and their Markdown."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from falldata.damage.metrics import DamageMetrics
+from falldata.errors import FalldataError
+
+
+#: (DamageMetrics field, paper column) in the paper's table order; J in both forms (J_step is
+#: the paper's definition, J_cum its "cumulative impulse" remark).
+TABLE_COLUMNS = (
+    ("max_joint_torque_nm", "tau (N*m)"),
+    ("max_joint_reaction_force_n", "f_joint (N)"),
+    ("max_contact_force_n", "f_contact (N)"),
+    ("max_step_ground_impulse_ns", "J_step (N*s)"),
+    ("cumulative_ground_impulse_ns", "J_cum (N*s)"),
+    ("illegal_contact", "N_illegal"),
+    ("max_joint_limit_violations", "N_limit"),
+    ("max_torque_ratio", "R_torque"),
+)
+_SCALAR_FIELDS = tuple(f.name for f in fields(DamageMetrics)
+                       if f.name not in ("joint_torque_peak_nm", "joint_reaction_peak_n",
+                                         "contact_force_peak_n", "illegal_steps_by_part"))
+
+
+def summarise(trials: Sequence[DamageMetrics]) -> dict:
+    """Mean and std (sample std, 0 for one trial) of every scalar metric over trials, plus
+    `illegal_contact_share`: the fraction of trials with an illegal contact (the paper's %)."""
+    if not trials:
+        raise FalldataError("no trials to summarise")
+    out: dict = {"n_trials": len(trials)}
+    for name in _SCALAR_FIELDS:
+        values = np.array([float(getattr(t, name)) for t in trials])
+        std = float(values.std(ddof=1)) if len(values) > 1 else 0.0
+        out[name] = {"mean": float(values.mean()), "std": std}
+    out["illegal_contact_share"] = out["illegal_contact"]["mean"]
+    return out
+
+
+def paired_difference(reference: np.ndarray, other: np.ndarray, resamples: int = 2000, seed: int = 0) -> dict:
+    """Mean of other - reference over the same states, with a 95% bootstrap interval.
+
+    Trials of two controllers from the same init states are paired: the state's own
+    severity cancels in the difference, so the interval is much tighter than the two
+    std columns suggest. Percentile bootstrap over states, `resamples` draws, fixed seed.
+    """
+    reference, other = np.asarray(reference, dtype=np.float64), np.asarray(other, dtype=np.float64)
+    if reference.shape != other.shape or reference.ndim != 1 or len(reference) == 0:
+        raise FalldataError("paired trials must be two equally long, non-empty series")
+    delta = other - reference
+    rng = np.random.default_rng(seed)
+    means = delta[rng.integers(0, len(delta), size=(resamples, len(delta)))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return {"mean": float(delta.mean()), "ci95": [float(low), float(high)]}
+
+
+def format_paired_table(reference: str, paired: Mapping[str, dict]) -> str:
+    """Markdown: per controller, the paired mean difference to `reference` [95% CI] per column."""
+    header = f"| method - {reference} | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (len(TABLE_COLUMNS) + 1)]
+    for method, columns in paired.items():
+        cells = []
+        for name, _ in TABLE_COLUMNS:
+            d = columns[name]
+            scale, unit = (100.0, " pp") if name == "illegal_contact" else (1.0, "")
+            cells.append(f"{scale * d['mean']:+.4g}{unit} [{scale * d['ci95'][0]:+.3g}, {scale * d['ci95'][1]:+.3g}]")
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def format_table(summaries: Mapping[str, dict]) -> str:
+    """The paper's table as Markdown: one row per method (name -> summarise(...))."""
+    header = "| method | n | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (len(TABLE_COLUMNS) + 2)]
+    for method, s in summaries.items():
+        cells = []
+        for name, _ in TABLE_COLUMNS:
+            if name == "illegal_contact":
+                cells.append(f"{100 * s['illegal_contact_share']:.0f}%")
+            else:
+                cells.append(f"{s[name]['mean']:.4g} ± {s[name]['std']:.3g}")
+        lines.append(f"| {method} | {s['n_trials']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
