@@ -1,29 +1,29 @@
 """`falldata generate`: simulate episodes on an executor and store them as shards.
 
 Shard k holds episodes [k*S, (k+1)*S) (S = episodes_per_shard, the last shard cut at
---episodes). Executors only simulate; this module writes the shards strictly in shard
-order, so the global frame `index` is contiguous and a run stopped anywhere leaves a
-prefix of complete shards. Re-running with the same config resumes after the last
-complete shard; another config is refused.
+--episodes). Executors only simulate; `falldata.dataset.writer.DatasetWriter` owns the
+dataset: it writes the shards strictly in shard order, so the global frame `index` is
+contiguous and a run stopped anywhere leaves a prefix of complete shards. Re-running with
+the same config resumes after the last complete shard and re-simulates any recorded shard
+whose files are damaged or missing; another config is refused.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from falldata.sim.config import EpisodeConfig, GenerateConfig
-from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH, STATS_PATH, TASKS_PATH, shard_files
-from falldata.dataset.manifest import aggregate_stats, falldata_json, info_json, tasks_parquet, totals
 from falldata.dataset.storage import Storage
-from falldata.dataset.writer import write_shard
+from falldata.dataset.writer import DatasetWriter
 from falldata.errors import FalldataError
+from falldata.progress import Progress
 from falldata.sim.executors import InlineExecutor, ProcessExecutor, RayExecutor, WorkerSetup, shard_episode_ids
 from falldata.sim.factors.cooccurrence import load_table, read_settings_file
 from falldata.sim.columns import frame_features
@@ -43,80 +43,12 @@ class GenerateSummary:
     new_episodes: int
     elapsed_s: float
     impact_times_s: list[float]
+    resimulated_episodes: int = 0      # episodes of damaged or missing shards simulated again
 
     @property
     def episodes_per_s(self) -> float:
-        return self.new_episodes / self.elapsed_s if self.elapsed_s > 0 else 0.0
-
-
-def existing_shards(storage: Storage, config_hash: str, episodes_per_shard: int) -> list[dict]:
-    """The complete shard prefix of an existing dataset (after checking its config)."""
-    if not storage.exists(MANIFEST_PATH):
-        if not storage.is_empty_or_missing():
-            raise FalldataError(f"{storage.display} exists and is not a falldata dataset; choose an empty or new directory")
-        return []
-    try:
-        manifest = json.loads(storage.read_bytes(MANIFEST_PATH))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FalldataError(f"{storage.display}/{MANIFEST_PATH} is corrupted ({exc})") from None
-    if manifest.get("config_hash") != config_hash:
-        raise FalldataError(
-            f"{storage.display} was written with another config (hash {manifest.get('config_hash')} != "
-            f"{config_hash}); use a new directory or the same options"
-        )
-    storage.remove_temp_files()
-    shards: list[dict] = []
-    for entry in sorted(manifest.get("shards", []), key=lambda e: e["shard_index"]):
-        files = shard_files(entry["shard_index"])
-        if entry["shard_index"] != len(shards) or not all(storage.exists(f) for f in files.values()):
-            break
-        shards.append(entry)
-    # A short last shard (an earlier, smaller --episodes) is regenerated in full.
-    if shards and shards[-1]["episodes"] < episodes_per_shard:
-        shards.pop()
-    # Files beyond the manifest's prefix (a run killed between a shard's rename and the
-    # manifest update) are dropped; they are regenerated identically.
-    k = len(shards)
-    while any(storage.exists(f) for f in shard_files(k).values()):
-        for f in shard_files(k).values():
-            storage.delete(f)
-        k += 1
-    return shards
-
-
-class _Progress:
-    """A rich progress bar with episodes/s, falls and ETA; silent when disabled."""
-
-    def __init__(self, total: int, done: int, falls: int, enabled: bool, count_falls: bool):
-        self.enabled, self.done, self.falls, self.count_falls = enabled, done, falls, count_falls
-        if not enabled:
-            return
-        from rich.progress import (
-            BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn,
-        )
-
-        self.bar = Progress(
-            TextColumn("[bold]generate " + ("falls" if count_falls else "episodes")), BarColumn(),
-            MofNCompleteColumn(), TextColumn("{task.fields[rate]:.2f} ep/s"),
-            TextColumn("falls {task.fields[falls]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-        )
-        self.start, self.new = time.monotonic(), 0
-        self.task = self.bar.add_task("generate", total=total, completed=falls if count_falls else done,
-                                      rate=0.0, falls=falls)
-        self.bar.start()
-
-    def episode(self, fell: bool) -> None:
-        self.done += 1
-        self.falls += int(fell)
-        if self.enabled:
-            self.new += 1
-            rate = self.new / max(time.monotonic() - self.start, 1e-9)
-            self.bar.update(self.task, completed=self.falls if self.count_falls else self.done,
-                            rate=rate, falls=self.falls)
-
-    def close(self) -> None:
-        if self.enabled:
-            self.bar.stop()
+        simulated = self.new_episodes + self.resimulated_episodes
+        return simulated / self.elapsed_s if self.elapsed_s > 0 else 0.0
 
 
 def load_factor_settings(source: Path | dict | None) -> dict:
@@ -169,10 +101,12 @@ def generate_dataset(
     executor: str = "process",
     ray_address: str | None = None,
     filesystem: pafs.FileSystem | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> GenerateSummary:
     """Generate (or resume) a dataset until `episodes` episodes or `falls` falls exist.
 
     `out_dir` is a local path or a URI pyarrow understands (or a path inside `filesystem`).
+    Resuming re-simulates damaged or missing shards, one line each through `log` (default: stderr).
     """
     target = _validate_options(episodes, falls, max_factors, workers, episodes_per_shard, episode_config, executor)
     workers = workers or os.cpu_count() or 1
@@ -195,73 +129,62 @@ def generate_dataset(
         factor_settings=settings,
     )
     features = frame_features(robot)
-    storage = Storage(out_dir, filesystem)
-    shards = existing_shards(storage, config.config_hash(), episodes_per_shard)
-    storage.check_writable()
-
-    def have() -> int:
-        return totals(shards)["falls" if falls is not None else "episodes"]
-
-    def write_meta() -> None:
-        storage.write_json(INFO_PATH, info_json(features, shards))
-        storage.write_json(MANIFEST_PATH, falldata_json(config, pol.contract, robot, shards, features))
-
-    if not storage.exists(MANIFEST_PATH):
-        storage.write_atomic(TASKS_PATH, tasks_parquet())
-        write_meta()
+    key = "falls" if falls is not None else "episodes"
+    writer = DatasetWriter(Storage(out_dir, filesystem), config, pol.contract, robot, features, log=log)
+    writer.open(key, target)
 
     start_time = time.monotonic()
-    before = totals(shards)
-    bar = _Progress(target, before["episodes"], before["falls"], progress, count_falls=falls is not None)
-    next_shard = len(shards)
-    finished: dict[int, list] = {}
+    before = writer.totals()
+    repairs = writer.repair_tasks()
+    intact = [e for e in writer.shards if e["shard_index"] not in writer.repairs]
+    falls_seen = sum(e["falls"] for e in intact)
+    bar = Progress("generate " + key, max(target, before[key]), progress, completed=sum(e[key] for e in intact),
+                   unit="ep", fields={"falls": falls_seen})
+
+    def on_episode(fell: bool) -> None:
+        nonlocal falls_seen
+        falls_seen += int(fell)
+        bar.advance(int(fell) if key == "falls" else 1, items=1, falls=falls_seen)
+
+    next_shard = writer.next_shard
 
     def next_shards(capacity: int):
-        """Up to `capacity` more (shard, episode limit) tasks, while more may be needed."""
+        """Up to `capacity` more (shard, episode limit) tasks: repairs first, then new shards while needed."""
         nonlocal next_shard
         for _ in range(max(capacity, 0)):
-            if have() >= target or not len(shard_episode_ids(next_shard, episodes_per_shard, episodes)):
+            if repairs:
+                yield repairs.pop(0)
+                continue
+            if not writer.wants_more() or not len(shard_episode_ids(next_shard, episodes_per_shard, episodes)):
                 return
             yield next_shard, episodes
             next_shard += 1
 
-    def deliver(shard_index: int, results: list) -> None:
-        finished[shard_index] = results
-        while len(shards) in finished and have() < target:
-            index = len(shards)
-            first_index = shards[-1]["first_index"] + shards[-1]["frames"] if shards else 0
-            try:
-                entry = write_shard(storage, index, finished.pop(index), features, first_index,
-                                    pol.contract.sha256, robot.model_sha256)
-            except OSError as exc:
-                raise FalldataError(f"cannot write shard {index} to {storage.display}: {exc.strerror or exc}") from None
-            shards.append(entry)
-            write_meta()
-
     setup = WorkerSetup(policy=policy, robot_xml=robot_xml, config=config, n_envs=min(episodes_per_shard, 16))
     if executor == "ray":
-        runner = RayExecutor(setup, ray_address, bar.episode)
+        runner = RayExecutor(setup, ray_address, on_episode)
     elif workers == 1:
-        runner = InlineExecutor(setup, bar.episode)
+        runner = InlineExecutor(setup, on_episode)
     else:
-        runner = ProcessExecutor(setup, workers, bar.episode)
+        runner = ProcessExecutor(setup, workers, on_episode)
     try:
-        runner.run(next_shards, deliver)
+        runner.run(next_shards, writer.add)
     finally:
         runner.close()
         bar.close()
-        storage.remove_temp_files()
-    storage.write_json(STATS_PATH, aggregate_stats(storage, shards))
-    after = totals(shards)
+        writer.close()
+    writer.finalize()
+    after = writer.totals()
     return GenerateSummary(
-        out_dir=storage.display,
+        out_dir=writer.storage.display,
         episodes=after["episodes"],
         falls=after["falls"],
         invalid=after["invalid"],
         frames=after["frames"],
         new_episodes=after["episodes"] - before["episodes"],
         elapsed_s=time.monotonic() - start_time,
-        impact_times_s=_impact_times(storage, shards),
+        impact_times_s=_impact_times(writer.storage, writer.shards),
+        resimulated_episodes=writer.resimulated_episodes,
     )
 
 

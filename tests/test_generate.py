@@ -191,3 +191,109 @@ def test_parquet_metadata_carries_units(reference):
     schema = pq.read_schema(reference / "data/chunk-000/file-000.parquet")
     assert schema.field("peak.contact_force_n").metadata[b"unit"] == b"N"
     assert schema.field("observation.joint_vel").metadata[b"unit"] == b"rad/s"
+
+
+def _same_files(root: Path, other: Path) -> None:
+    """Every file of `root` exists in `other` with the same bytes, and nothing else does."""
+    files = sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(other) for p in other.rglob("*") if p.is_file())
+    for relative in files:
+        assert (root / relative).read_bytes() == (other / relative).read_bytes(), relative
+
+
+def _damaged_copy(reference: Path, tmp_path: Path, relative: str, truncate_to: int | None) -> Path:
+    import shutil
+
+    root = tmp_path / "damaged"
+    shutil.copytree(reference, root)
+    if truncate_to is None:
+        (root / relative).unlink()
+    else:
+        os.truncate(root / relative, truncate_to)
+    return root
+
+
+def test_resume_resimulates_a_truncated_data_shard(reference, tmp_path, capsys):
+    root = _damaged_copy(reference, tmp_path, "data/chunk-000/file-001.parquet", 1000)
+    with pytest.raises(FalldataError, match="checksum mismatch"):
+        validate_dataset(root)
+    summary = generate_dataset(root, episodes=EPISODES, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    # One line on stderr names the shard and what was wrong with it.
+    reported = [line for line in capsys.readouterr().err.splitlines() if line.startswith("re-simulating")]
+    assert reported == ["re-simulating shard 1: data/chunk-000/file-001.parquet checksum mismatch"]
+    assert (summary.new_episodes, summary.resimulated_episodes, summary.episodes) == (0, SHARD, EPISODES)
+    validate_dataset(root)
+    _same_files(reference, root)          # the re-simulated shard has the original bytes
+
+
+def test_resume_resimulates_a_deleted_episodes_shard_only(reference, tmp_path):
+    root = _damaged_copy(reference, tmp_path, "meta/episodes/chunk-000/file-000.parquet", None)
+    lines: list[str] = []
+    summary = generate_dataset(root, episodes=EPISODES, seed=3, workers=1, episodes_per_shard=SHARD,
+                               progress=False, log=lines.append)
+    assert lines == ["re-simulating shard 0: meta/episodes/chunk-000/file-000.parquet missing"]
+    # Only shard 0 was simulated again; shard 1 was verified and kept.
+    assert (summary.new_episodes, summary.resimulated_episodes) == (0, SHARD)
+    validate_dataset(root)
+    _same_files(reference, root)
+
+
+def test_resume_repairs_statistics_and_metadata_files(reference, tmp_path):
+    root = _damaged_copy(reference, tmp_path, "meta/stats_parts/chunk-000/file-001.json", None)
+    (root / "meta/info.json").unlink()
+    (root / "meta/tasks.parquet").write_bytes(b"not parquet")
+    (root / "meta/stats.json").write_text("{")
+    lines: list[str] = []
+    generate_dataset(root, episodes=EPISODES, seed=3, workers=1, episodes_per_shard=SHARD,
+                     progress=False, log=lines.append)
+    assert lines == ["re-simulating shard 1: meta/stats_parts/chunk-000/file-001.json missing",
+                     "rewriting meta/tasks.parquet: unreadable", "rewriting meta/info.json: missing"]
+    _same_files(reference, root)
+
+
+def test_resume_refuses_a_shard_that_does_not_reproduce(reference, tmp_path):
+    root = _damaged_copy(reference, tmp_path, "data/chunk-000/file-001.parquet", 1000)
+    manifest_path = root / "meta/falldata.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["shards"][1]["frames"] += 1          # as if this setup simulated other episodes
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(FalldataError, match="does not match the manifest"):
+        generate_dataset(root, episodes=EPISODES, seed=3, workers=1, episodes_per_shard=SHARD,
+                         progress=False, log=lambda line: None)
+    assert (root / "data/chunk-000/file-001.parquet").stat().st_size == 1000     # left as found
+    with pytest.raises(FalldataError, match="checksum mismatch"):
+        validate_dataset(root)
+
+
+def test_rerun_keeps_a_complete_short_last_shard(reference, tmp_path):
+    # 3 episodes in shards of 2: shard 1 is short. Asking for 3 again simulates nothing.
+    root = tmp_path / "short"
+    generate_dataset(root, episodes=3, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    again = generate_dataset(root, episodes=3, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    assert (again.new_episodes, again.resimulated_episodes, again.episodes) == (0, 0, 3)
+    # Growing past it regenerates the short shard in full: the same data as a one-shot run.
+    generate_dataset(root, episodes=EPISODES, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    assert _frames(root).equals(_frames(reference))
+    validate_dataset(root)
+
+
+@pytest.mark.unit
+def test_progress_bar_counts_one_thing_and_rates_another():
+    from falldata.progress import Progress, counter
+
+    bar = Progress("generate falls", 3, True, completed=1, unit="ep", fields={"falls": 1})
+    try:
+        bar.advance(0, items=1, falls=1)           # an episode that did not fall
+        bar.advance(1, items=1, falls=2)           # one that fell
+        task = bar.bar.tasks[0]
+        assert (task.completed, task.total, task.fields["falls"], bar.items) == (2, 3, 2, 2)
+        assert task.fields["rate"] > 0
+    finally:
+        bar.close()
+    silent = Progress("x", 5, False)
+    silent.advance(2)
+    assert silent.items == 2
+    with counter("eval", 4, True) as advance:
+        advance(3)
+    with counter("eval", 4, False) as advance:
+        advance(3)

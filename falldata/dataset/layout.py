@@ -39,6 +39,8 @@ MANIFEST_PATH = "meta/falldata.json"
 STATS_PATH = "meta/stats.json"
 TASKS_PATH = "meta/tasks.parquet"
 TEMP_SUFFIX = ".tmp"
+#: The one LeRobot task of every falldata dataset (meta/tasks.parquet, the episodes' `tasks`).
+TASK = "walk under perturbations"
 
 
 def shard_location(shard_index: int) -> dict[str, int]:

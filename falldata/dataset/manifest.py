@@ -11,9 +11,8 @@ import pyarrow.parquet as pq
 
 from falldata import SCHEMA_VERSION, __version__
 from falldata.sim.config import GenerateConfig
-from falldata.dataset.layout import CHUNK_SIZE, CODEBASE_VERSION, DATA_PATH, shard_files
+from falldata.dataset.layout import CHUNK_SIZE, CODEBASE_VERSION, DATA_PATH, TASK, shard_files
 from falldata.dataset.storage import Storage
-from falldata.dataset.writer import TASK
 from falldata.sim.factors import FACTOR_NAMES
 from falldata.sim.columns import INDEX_FEATURES, Feature
 from falldata.contracts.walking import CONTROL_DT_S, PolicyContract
@@ -84,6 +83,32 @@ def falldata_json(config: GenerateConfig, policy: PolicyContract, robot: RobotMo
         "totals": totals(shards),
         "shards": shards,
     }
+
+
+def shard_problem(storage: Storage, entry: dict, stats_keys: set[str] | None = None) -> tuple[str, str] | None:
+    """The first thing wrong with a recorded shard's files, as (relative path, what), or None.
+
+    The data and episode files are hashed against the manifest's sha256 ("missing" or
+    "checksum mismatch"). With `stats_keys`, the shard's partial statistics (not checksummed)
+    must also read back as JSON with exactly those features ("missing" or "unreadable").
+    """
+    for key in ("data", "episodes"):
+        relative = entry.get(f"{key}_file") or shard_files(entry["shard_index"])[key]
+        if not storage.exists(relative):
+            return relative, "missing"
+        if storage.sha256(relative) != entry.get(f"{key}_sha256"):
+            return relative, "checksum mismatch"
+    if stats_keys is not None:
+        relative = shard_files(entry["shard_index"])["stats"]
+        if not storage.exists(relative):
+            return relative, "missing"
+        try:
+            part = json.loads(storage.read_bytes(relative))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return relative, "unreadable"
+        if not isinstance(part, dict) or set(part) != stats_keys:
+            return relative, "unreadable"
+    return None
 
 
 def aggregate_stats(storage: Storage, shards: list[dict]) -> dict:

@@ -9,6 +9,7 @@ sees a half-written file under its final name.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import uuid
 from pathlib import Path
@@ -57,6 +58,14 @@ class Storage:
     def read_bytes(self, relative: str) -> bytes:
         with self.fs.open_input_stream(self.path(relative)) as stream:
             return stream.read()
+
+    def sha256(self, relative: str, block_size: int = 1 << 20) -> str:
+        """Hex SHA-256 of a stored file, read in blocks (FileNotFoundError if it is missing)."""
+        digest = hashlib.sha256()
+        with self.fs.open_input_stream(self.path(relative)) as stream:
+            while block := stream.read(block_size):
+                digest.update(block)
+        return digest.hexdigest()
 
     def write_atomic(self, relative: str, payload: bytes) -> None:
         if self.local:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from importlib import resources
 from pathlib import Path
@@ -10,6 +9,8 @@ from pathlib import Path
 import jsonschema
 
 from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH, read_json
+from falldata.dataset.manifest import shard_problem
+from falldata.dataset.storage import Storage
 from falldata.errors import FalldataError
 
 SCHEMAS = {INFO_PATH: "info.schema.json", MANIFEST_PATH: "falldata.schema.json"}
@@ -30,10 +31,10 @@ def validate_dataset(root: Path, checksums: bool = True) -> None:
             raise FalldataError(f"{root / relative}: {exc.message} (at {where or 'top level'})") from None
     if not checksums:
         return
+    storage = Storage(root)
     for shard in read_json(root / MANIFEST_PATH)["shards"]:
-        for key in ("data", "episodes"):
-            path = root / shard[f"{key}_file"]
-            if not path.exists():
-                raise FalldataError(f"{path}: missing shard file")
-            if hashlib.sha256(path.read_bytes()).hexdigest() != shard[f"{key}_sha256"]:
-                raise FalldataError(f"{path}: checksum mismatch (corrupted shard)")
+        problem = shard_problem(storage, shard)
+        if problem is not None:
+            relative, what = problem
+            detail = "missing shard file" if what == "missing" else "checksum mismatch (corrupted shard)"
+            raise FalldataError(f"{root / relative}: {detail}")

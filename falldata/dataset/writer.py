@@ -1,26 +1,34 @@
-"""Turn simulated episodes into one shard: frame table, episode table, partial stats.
+"""Write a dataset: simulated episodes into shards, the shards and manifests onto storage.
 
-A shard's three files are each written atomically (temp + rename); the episode table is
-written last and marks the shard complete.
+`write_shard` turns one shard's episodes into its three files (frame table, episode table,
+partial stats), each written atomically (temp + rename); the episode table is written last
+and marks the shard complete. `DatasetWriter` owns a whole dataset while it is generated:
+create or resume it, add shards in shard order, save the manifests, finalize.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from typing import Sequence
+import sys
+from typing import Callable, Sequence
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from falldata import __version__
-from falldata.dataset.layout import parquet_bytes, shard_files, shard_location
+from falldata.dataset.layout import (
+    INFO_PATH, MANIFEST_PATH, STATS_PATH, TASK, TASKS_PATH, parquet_bytes, shard_files, shard_location,
+)
+from falldata.dataset.manifest import aggregate_stats, falldata_json, info_json, shard_problem, tasks_parquet, totals
 from falldata.dataset.storage import Storage
+from falldata.errors import FalldataError
 from falldata.sim.factors import FACTOR_NAMES
 from falldata.sim.columns import INDEX_FEATURES, Feature
 from falldata.sim.simulator import EpisodeResult
 
-TASK = "walk under perturbations"
+__all__ = ["TASK", "DatasetWriter", "encode_shard", "write_shard"]
 
 
 def _arrow_type(feature: Feature) -> pa.DataType:
@@ -150,15 +158,15 @@ def partial_stats(results: Sequence[EpisodeResult], features: dict[str, Feature]
     return parts
 
 
-def write_shard(storage: Storage, shard_index: int, results, features, first_index, policy_sha256, robot_sha256) -> dict:
-    """Write shard `shard_index`; returns its manifest entry."""
+def encode_shard(shard_index: int, results, features, first_index, policy_sha256, robot_sha256) -> tuple[dict, dict]:
+    """Shard `shard_index` in memory: ({"data"|"stats"|"episodes": file bytes}, its manifest entry)."""
     files = shard_files(shard_index)
-    data_bytes = parquet_bytes(frame_table(results, features, first_index))
-    episodes_bytes = parquet_bytes(episode_table(results, shard_index, first_index, policy_sha256, robot_sha256))
-    storage.write_atomic(files["data"], data_bytes)
-    storage.write_atomic(files["stats"], json.dumps(partial_stats(results, features)).encode())
-    storage.write_atomic(files["episodes"], episodes_bytes)       # last: marks the shard complete
-    return {
+    payloads = {
+        "data": parquet_bytes(frame_table(results, features, first_index)),
+        "stats": json.dumps(partial_stats(results, features)).encode(),
+        "episodes": parquet_bytes(episode_table(results, shard_index, first_index, policy_sha256, robot_sha256)),
+    }
+    entry = {
         "shard_index": shard_index,
         "data_file": files["data"],
         "episodes_file": files["episodes"],
@@ -169,7 +177,246 @@ def write_shard(storage: Storage, shard_index: int, results, features, first_ind
         "invalid": int(sum(not r.valid for r in results)),
         "first_episode": results[0].spec.episode_index,
         "first_index": first_index,
-        "data_sha256": hashlib.sha256(data_bytes).hexdigest(),
-        "episodes_sha256": hashlib.sha256(episodes_bytes).hexdigest(),
-        "data_bytes": len(data_bytes),
+        "data_sha256": hashlib.sha256(payloads["data"]).hexdigest(),
+        "episodes_sha256": hashlib.sha256(payloads["episodes"]).hexdigest(),
+        "data_bytes": len(payloads["data"]),
     }
+    return payloads, entry
+
+
+def _store_shard(storage: Storage, shard_index: int, payloads: dict) -> None:
+    files = shard_files(shard_index)
+    for key in ("data", "stats", "episodes"):           # episodes last: marks the shard complete
+        storage.write_atomic(files[key], payloads[key])
+
+
+def write_shard(storage: Storage, shard_index: int, results, features, first_index, policy_sha256, robot_sha256) -> dict:
+    """Write shard `shard_index`; returns its manifest entry."""
+    payloads, entry = encode_shard(shard_index, results, features, first_index, policy_sha256, robot_sha256)
+    _store_shard(storage, shard_index, payloads)
+    return entry
+
+
+def _to_stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+#: Manifest fields a re-simulated shard must reproduce for the shards after it to stay valid.
+_SHAPE_KEYS = ("shard_index", "first_episode", "episodes", "frames", "first_index")
+
+
+class DatasetWriter:
+    """The one owner of a dataset directory while it is generated.
+
+    create or resume (`open`) -> `add` shards as they are simulated -> `save` (after every
+    shard) -> `finalize`. Shard k holds episodes [k*S, (k+1)*S); shards are written strictly in
+    shard order, so the global frame `index` is contiguous and a run stopped anywhere leaves a
+    prefix of complete shards.
+
+    Resuming checks the config hash, then verifies every shard the manifest records (its data
+    and episode files against their sha256, its partial statistics by reading them back). A
+    damaged or missing shard is listed in `repairs` with the episodes it must hold; episodes
+    are deterministic from (seed, episode index, config), so once re-simulated and `add`ed it
+    is rewritten with the recorded bytes. `finalize` refuses to finish while a repair is
+    outstanding, so a run never ends with success over a damaged dataset.
+    """
+
+    def __init__(self, storage: Storage, config, policy, robot, features: dict[str, Feature],
+                 log: Callable[[str], None] | None = None):
+        self.storage, self.config, self.policy, self.robot, self.features = storage, config, policy, robot, features
+        self.log = log or _to_stderr
+        self.shards: list[dict] = []            # manifest entries of the complete shard prefix
+        self.repairs: dict[int, dict] = {}      # shard index -> recorded entry, to be re-simulated
+        self.resimulated_episodes = 0
+        self._pending: dict[int, list] = {}     # simulated shards waiting for their predecessors
+        self._key, self._target = "episodes", None
+
+    # -- create / resume -----------------------------------------------------------------------
+    def open(self, key: str = "episodes", target: int | None = None) -> None:
+        """Create the dataset, or resume the one in storage, until totals()[key] reaches `target`.
+
+        Refuses a non-empty folder that is not a falldata dataset and a dataset written with
+        another config, before anything is written.
+        """
+        if key not in ("episodes", "falls"):
+            raise ValueError(f"key must be 'episodes' or 'falls', got {key!r}")
+        self._key, self._target = key, target
+        storage = self.storage
+        manifest = self._read_manifest()
+        storage.check_writable()
+        if manifest is None:
+            storage.write_atomic(TASKS_PATH, tasks_parquet())
+            self.save()
+            return
+        storage.remove_temp_files()
+        changed = self._resume(manifest)
+        self._check_tasks()
+        if changed:
+            self.save()
+        else:
+            self._check_info()
+
+    def _read_manifest(self) -> dict | None:
+        storage = self.storage
+        if not storage.exists(MANIFEST_PATH):
+            if not storage.is_empty_or_missing():
+                raise FalldataError(f"{storage.display} exists and is not a falldata dataset; "
+                                    "choose an empty or new directory")
+            return None
+        try:
+            manifest = json.loads(storage.read_bytes(MANIFEST_PATH))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise FalldataError(f"{storage.display}/{MANIFEST_PATH} is corrupted ({exc})") from None
+        config_hash = self.config.config_hash()
+        if manifest.get("config_hash") != config_hash:
+            raise FalldataError(
+                f"{storage.display} was written with another config (hash {manifest.get('config_hash')} != "
+                f"{config_hash}); use a new directory or the same options"
+            )
+        return manifest
+
+    def _resume(self, manifest: dict) -> bool:
+        """Take the manifest's shard prefix, schedule repairs, drop what lies beyond; True if the manifest changes."""
+        storage = self.storage
+        recorded = sorted(manifest.get("shards", []), key=lambda e: e["shard_index"])
+        for entry in recorded:
+            if entry["shard_index"] != len(self.shards):
+                break
+            self.shards.append(entry)
+        changed = len(self.shards) != len(recorded)
+        # A short last shard (an earlier, smaller --episodes) is regenerated in full when the
+        # target needs episodes beyond it; otherwise it is kept.
+        if (self.shards and self.shards[-1]["episodes"] < self.config.episodes_per_shard
+                and self.wants_more()):
+            self.shards.pop()
+            changed = True
+        stats_keys = {name for name, f in self.features.items() if f.dtype != "bool"}
+        for entry in self.shards:
+            problem = shard_problem(storage, entry, stats_keys)
+            if problem is not None:
+                relative, what = problem
+                self.log(f"re-simulating shard {entry['shard_index']}: {relative} {what}")
+                self.repairs[entry["shard_index"]] = entry
+        # Files beyond the kept prefix (a run killed between a shard's rename and the manifest
+        # update, or a dropped short shard) are deleted; they are regenerated identically.
+        k = len(self.shards)
+        while any(storage.exists(f) for f in shard_files(k).values()):
+            for f in shard_files(k).values():
+                storage.delete(f)
+            k += 1
+        return changed
+
+    def _check_tasks(self) -> None:
+        """meta/tasks.parquet is the same for every dataset: rewrite it when it is missing or unreadable."""
+        if not self.storage.exists(TASKS_PATH):
+            what = "missing"
+        else:
+            try:
+                table = pq.read_table(self.storage.path(TASKS_PATH), filesystem=self.storage.fs)
+                if table.column("task").to_pylist() == [TASK] and table.column("task_index").to_pylist() == [0]:
+                    return
+            except (pa.ArrowInvalid, KeyError, OSError):
+                pass
+            what = "unreadable"
+        self.log(f"rewriting {TASKS_PATH}: {what}")
+        self.storage.write_atomic(TASKS_PATH, tasks_parquet())
+
+    def _check_info(self) -> None:
+        """meta/info.json follows from the shards: rewrite it when it does not match them."""
+        expected = info_json(self.features, self.shards)
+        if not self.storage.exists(INFO_PATH):
+            what = "missing"
+        else:
+            try:
+                if json.loads(self.storage.read_bytes(INFO_PATH)) == expected:
+                    return
+                what = "does not match the shards"
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                what = "unreadable"
+        self.log(f"rewriting {INFO_PATH}: {what}")
+        self.storage.write_json(INFO_PATH, expected)
+
+    # -- what to simulate ----------------------------------------------------------------------
+    def totals(self) -> dict[str, int]:
+        return totals(self.shards)
+
+    def wants_more(self) -> bool:
+        """Whether the target needs shards beyond the complete prefix."""
+        return self._target is None or self.totals()[self._key] < self._target
+
+    def repair_tasks(self) -> list[tuple[int, int]]:
+        """(shard index, episode limit) of every shard still to be re-simulated."""
+        return [(k, e["first_episode"] + e["episodes"]) for k, e in sorted(self.repairs.items())]
+
+    @property
+    def next_shard(self) -> int:
+        """The first shard index not in the dataset yet."""
+        return len(self.shards)
+
+    # -- add / save / finalize -----------------------------------------------------------------
+    def add(self, shard_index: int, results: list) -> None:
+        """A simulated shard: repairs are rewritten at once, new shards once their predecessors are in.
+
+        New shards arriving after the target is reached are dropped.
+        """
+        if shard_index in self.repairs:
+            self._repair(shard_index, results)
+            return
+        if shard_index < len(self.shards):
+            return                                              # already in the dataset
+        self._pending[shard_index] = results
+        while len(self.shards) in self._pending and self.wants_more():
+            index = len(self.shards)
+            first_index = self.shards[-1]["first_index"] + self.shards[-1]["frames"] if self.shards else 0
+            payloads, entry = self._encode(index, self._pending.pop(index), first_index)
+            self._store(index, payloads)
+            self.shards.append(entry)
+            self.save()
+
+    def _repair(self, shard_index: int, results: list) -> None:
+        recorded = self.repairs[shard_index]
+        payloads, entry = self._encode(shard_index, results, recorded["first_index"])
+        if any(entry[k] != recorded.get(k) for k in _SHAPE_KEYS):
+            raise FalldataError(
+                f"re-simulated shard {shard_index} does not match the manifest ({entry['frames']} frames, "
+                f"{recorded.get('frames')} recorded): this setup does not reproduce {self.storage.display}; "
+                "regenerate it in a new directory"
+            )
+        self._store(shard_index, payloads)
+        del self.repairs[shard_index]
+        self.resimulated_episodes += entry["episodes"]
+        if entry != recorded:
+            # Same episodes and frame ranges, other bytes (floating point differs on this machine):
+            # the shard is sound and the manifest now records what is on disk.
+            self.log(f"shard {shard_index}: re-simulated with other bytes than recorded; manifest updated")
+            self.shards[shard_index] = entry
+            self.save()
+
+    def _encode(self, shard_index: int, results: list, first_index: int) -> tuple[dict, dict]:
+        return encode_shard(shard_index, results, self.features, first_index,
+                            self.policy.sha256, self.robot.model_sha256)
+
+    def _store(self, shard_index: int, payloads: dict) -> None:
+        try:
+            _store_shard(self.storage, shard_index, payloads)
+        except OSError as exc:
+            raise FalldataError(f"cannot write shard {shard_index} to {self.storage.display}: "
+                                f"{exc.strerror or exc}") from None
+
+    def save(self) -> None:
+        """meta/info.json and meta/falldata.json for the shards written so far."""
+        self.storage.write_json(INFO_PATH, info_json(self.features, self.shards))
+        self.storage.write_json(MANIFEST_PATH, falldata_json(self.config, self.policy, self.robot,
+                                                             self.shards, self.features))
+
+    def finalize(self) -> None:
+        """meta/stats.json (the manifests are saved with every shard); refused while a damaged
+        shard has not been re-simulated."""
+        if self.repairs:
+            raise FalldataError(f"{self.storage.display}: damaged shards {sorted(self.repairs)} were not "
+                                "re-simulated; the dataset is incomplete (run the same command again)")
+        self.storage.write_json(STATS_PATH, aggregate_stats(self.storage, self.shards))
+
+    def close(self) -> None:
+        """Remove leftovers of interrupted writes (also after a failed run)."""
+        self.storage.remove_temp_files()
