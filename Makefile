@@ -27,7 +27,7 @@ $(STAMP): pyproject.toml Makefile
 demo: install
 	$(VENV)/bin/falldata demo
 
-# Headless Chromium renders the HTML report in tests/test_report.py. Installed only when it
+# Headless Chromium renders the HTML report in tests/view/test_report.py. Installed only when it
 # is missing and apt-get exists; where that fails (no root, no network) `make test` still
 # runs and that one check skips.
 system-deps:

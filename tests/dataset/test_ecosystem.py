@@ -71,7 +71,7 @@ def test_layout_details_the_readers_rely_on(dataset):
                     reason="lerobot needs its own venv: run `make check-lerobot` (or set FALLDATA_CHECK_LEROBOT=1)")
 def test_lerobot_dataset_iterates_every_frame():
     """scripts/check_lerobot.sh (builds .venv-lerobot on first use, minutes) with this venv's falldata."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "FALLDATA": str(Path(sys.executable).parent / "falldata")}
     run = subprocess.run(["bash", str(root / "scripts/check_lerobot.sh")], cwd=root, env=env,
                          capture_output=True, text=True, timeout=3600)
