@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import io
 import json
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from falldata import SCHEMA_VERSION, __version__
 from falldata.sim.config import GenerateConfig
-from falldata.dataset.layout import CHUNK_SIZE, CODEBASE_VERSION, DATA_PATH, TASK, shard_files
+from falldata.dataset.layout import CHUNK_SIZE, CODEBASE_VERSION, DATA_PATH, TASK, parquet_bytes, shard_files
 from falldata.dataset.storage import Storage
 from falldata.sim.factors import FACTOR_NAMES
 from falldata.sim.columns import INDEX_FEATURES, Feature
@@ -152,6 +150,4 @@ _TASKS_PANDAS_METADATA = {
 def tasks_parquet() -> bytes:
     table = pa.table({"task_index": pa.array([0], pa.int64()), "task": pa.array([TASK], pa.string())})
     table = table.replace_schema_metadata({"pandas": json.dumps(_TASKS_PANDAS_METADATA)})
-    sink = io.BytesIO()
-    pq.write_table(table, sink)
-    return sink.getvalue()
+    return parquet_bytes(table)

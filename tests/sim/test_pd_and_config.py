@@ -40,3 +40,15 @@ def test_every_factor_range_is_in_the_config_hash(monkeypatch):
     monkeypatch.setattr(ExternalForce.__init__, "__defaults__", (changed,))
     assert GenerateConfig().factor_configs()["external_force"]["forward_m_s"] == (-3.0, 3.0)
     assert GenerateConfig().config_hash() != before
+
+
+def test_the_factor_table_is_written_in_the_same_order_whatever_the_hash_seed():
+    """meta/falldata.json holds the table: it must not depend on Python's hash randomisation."""
+    import subprocess
+    import sys
+
+    code = ("import json; from falldata.sim.factors.cooccurrence import load_table; "
+            "print(json.dumps(load_table().to_json()))")
+    outputs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                              env={"PYTHONHASHSEED": seed, "PATH": ""}).stdout for seed in ("1", "2", "3")}
+    assert len(outputs) == 1 and "pair_affinity" in outputs.pop()

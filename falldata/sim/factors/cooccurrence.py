@@ -24,7 +24,8 @@ class CooccurrenceTable:
         return {
             "count_weights": {str(k): v for k, v in sorted(self.count_weights.items())},
             "factor_weights": dict(self.factor_weights),
-            "pair_affinity": {"+".join(sorted(pair)): v for pair, v in sorted(self.pair_affinity.items(), key=str)},
+            # Sorted by the joined names: a frozenset's str() follows the process's hash seed.
+            "pair_affinity": dict(sorted(("+".join(sorted(pair)), v) for pair, v in self.pair_affinity.items())),
         }
 
     def draw(self, rng: np.random.Generator, max_factors: int) -> list[str]:
