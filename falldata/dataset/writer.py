@@ -222,8 +222,9 @@ class DatasetWriter:
     """
 
     def __init__(self, storage: Storage, config, policy, robot, features: dict[str, Feature],
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, manifest_extra: dict | None = None):
         self.storage, self.config, self.policy, self.robot, self.features = storage, config, policy, robot, features
+        self.manifest_extra = dict(manifest_extra or {})    # further top-level keys of meta/falldata.json
         self.log = log or _to_stderr
         self.shards: list[dict] = []            # manifest entries of the complete shard prefix
         self.repairs: dict[int, dict] = {}      # shard index -> recorded entry, to be re-simulated
@@ -406,8 +407,8 @@ class DatasetWriter:
     def save(self) -> None:
         """meta/info.json and meta/falldata.json for the shards written so far."""
         self.storage.write_json(INFO_PATH, info_json(self.features, self.shards))
-        self.storage.write_json(MANIFEST_PATH, falldata_json(self.config, self.policy, self.robot,
-                                                             self.shards, self.features))
+        manifest = falldata_json(self.config, self.policy, self.robot, self.shards, self.features)
+        self.storage.write_json(MANIFEST_PATH, {**manifest, **self.manifest_extra})
 
     def finalize(self) -> None:
         """meta/stats.json (the manifests are saved with every shard); refused while a damaged

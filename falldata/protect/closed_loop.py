@@ -33,11 +33,10 @@ import numpy as np
 from falldata.contracts.predictor import StreamingPredictor
 from falldata.contracts.protective import frames_from_recording
 from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy
-from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH, STATS_PATH, TASKS_PATH, atomic_write_json
-from falldata.dataset.manifest import aggregate_stats, falldata_json, info_json, tasks_parquet
+from falldata.dataset.layout import atomic_write_json
 from falldata.dataset.reader import open_dataset
 from falldata.dataset.storage import Storage
-from falldata.dataset.writer import write_shard
+from falldata.dataset.writer import DatasetWriter
 from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
 from falldata.protect.controllers import check_controller_name, make_controller
@@ -203,24 +202,16 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
     # The twins' own config (factor table included): the same episode specs, step for step.
     config = GenerateConfig.from_json(twin.manifest["config"])
     features = {**frame_features(robot), **PROTECT_FEATURES}
-    protected_dir = out_dir / "protected"
-    storage = Storage(protected_dir)
-    storage.check_writable()
-    storage.write_atomic(TASKS_PATH, tasks_parquet())
     protection = Protection(str(Path(predictor_run).absolute()), controller, threshold)
+    writer = DatasetWriter(Storage(out_dir / "protected"), config, pol.contract, robot, features, manifest_extra={
+        "closed_loop": {"predictor_run": str(Path(predictor_run).absolute()), "threshold": threshold,
+                        "controller": controller}})
+    writer.open()
     protected = simulate_protected(config, policy, protection, episodes, workers or os.cpu_count() or 1)
     engaged_at = {r.spec.episode_index: engage_step(r) for r in protected}
-    shards = []
-    for first in range(0, episodes, config.episodes_per_shard):
-        first_index = shards[-1]["first_index"] + shards[-1]["frames"] if shards else 0
-        shards.append(write_shard(storage, len(shards), protected[first: first + config.episodes_per_shard], features,
-                                  first_index, pol.contract.sha256, robot.model_sha256))
-    storage.write_json(INFO_PATH, info_json(features, shards))
-    manifest = falldata_json(config, pol.contract, robot, shards, features)
-    manifest["closed_loop"] = {"predictor_run": str(Path(predictor_run).absolute()), "threshold": threshold,
-                               "controller": controller}
-    storage.write_json(MANIFEST_PATH, manifest)
-    storage.write_json(STATS_PATH, aggregate_stats(storage, shards))
+    for shard, first in enumerate(range(0, episodes, config.episodes_per_shard)):
+        writer.add(shard, protected[first: first + config.episodes_per_shard])
+    writer.finalize()
 
     # 3. Engagement statistics against the twins.
     twin_rows = {r["episode_index"]: r for r in twin.episodes().iter_rows(named=True)}
