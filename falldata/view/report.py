@@ -363,12 +363,17 @@ def plot_factor_fall_rate(factors: pl.DataFrame) -> str:
                "tab:red", offset=-0.2, height=0.38, label="with factor (any combination)")
     _rate_bars(ax, labels, factors, "sole_fall_rate", "sole_rate_low", "sole_rate_high", "sole_episodes", "sole_falls",
                "tab:blue", offset=0.2, height=0.38, label="only factor")
-    ax.set_yticks(np.arange(len(labels)), labels)
+    return _rate_axes(fig, ax, labels, "Fall rate per failure factor", legend_columns=2)
+
+
+def _rate_axes(fig, ax, labels: list[str], title: str, legend_columns: int, fontsize=None) -> str:
+    """Finish a horizontal fall-rate bar chart (one row per label, 0-100 % plus the count column)."""
+    ax.set_yticks(np.arange(len(labels)), labels, fontsize=fontsize)
     ax.invert_yaxis()
     ax.set_xlim(0, 115)
     ax.set_xlabel("fall rate [%] (95% Wilson interval; falls/episodes at right)")
-    _legend_above(ax, ncol=2)
-    ax.set_title("Fall rate per failure factor", pad=26)
+    _legend_above(ax, ncol=legend_columns)
+    ax.set_title(title, pad=26)
     return _png(fig)
 
 
@@ -386,13 +391,7 @@ def plot_combination_fall_rate(combinations: pl.DataFrame) -> str:
                 label=f"{k} factor{'s' if k != 1 else ''}")
         for yi, f, e in zip(y, rows["falls"], rows["episodes"]):
             ax.text(102, yi, f"{f}/{e}", va="center", fontsize=7, color="0.25")
-    ax.set_yticks(np.arange(len(labels)), labels, fontsize=8)
-    ax.invert_yaxis()
-    ax.set_xlim(0, 115)
-    ax.set_xlabel("fall rate [%] (95% Wilson interval; falls/episodes at right)")
-    _legend_above(ax, ncol=3)
-    ax.set_title("Fall rate per factor combination", pad=26)
-    return _png(fig)
+    return _rate_axes(fig, ax, labels, "Fall rate per factor combination", legend_columns=3, fontsize=8)
 
 
 def plot_impact_time(episodes: pl.DataFrame) -> str:
