@@ -38,7 +38,9 @@ def print_summary(summary, header: str = "dataset") -> None:
     )
     typer.echo(
         f"{header}: {summary.out_dir}\n"
-        f"  episodes {summary.episodes} (new {summary.new_episodes}), falls {summary.falls} "
+        f"  episodes {summary.episodes} (new {summary.new_episodes}"
+        + (f", re-simulated {summary.resimulated_episodes}" if getattr(summary, "resimulated_episodes", 0) else "")
+        + f"), falls {summary.falls} "
         f"({100 * summary.falls / max(summary.episodes, 1):.0f}%), invalid {summary.invalid}, frames {summary.frames}\n"
         f"  {spread}\n"
         f"  throughput {summary.episodes_per_s:.2f} episodes/s over {summary.elapsed_s:.1f} s"

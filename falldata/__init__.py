@@ -1,6 +1,6 @@
 """falldata: simulated Unitree G1 fall trajectories, labels, predictors and damage metrics.
 
-Data flows one way: simulate -> record -> store -> label -> learn -> view.
+Data flows one way: simulate -> record -> store -> label -> learn -> protect -> view.
 """
 
 __version__ = "0.2.0"

@@ -6,6 +6,6 @@
   II: full meshes). init_sets.py: Stage I states in memory, Stage II sets, episode split.
 - rewards.py: one function per reward term, registered in REWARD_TERMS.
 - observations.py, randomization.py, env.py (FallEnv, an rsl_rl VecEnv), parallel.py
-  (the same over worker processes), export.py (ONNX under falldata.protect.controllers'
+  (the same over worker processes), export.py (ONNX under falldata.contracts.protective's
   protective contract), train.py (`train_policy`).
 """

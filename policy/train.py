@@ -4,7 +4,7 @@ Stage I (`stage=1`): capsule model, Stage I init states sampled in memory. Stage
 (`stage=2`): full mesh model, an init-state set (`init_dir`, the training split). `resume`
 takes a checkpoint (model_*.pt, e.g. Stage I's last) to continue from. The run folder
 holds rsl_rl's TensorBoard events and checkpoints (model_<it>.pt), `config.json` and
-`policy.onnx` (falldata.protect.controllers contract, see policy/export.py).
+`policy.onnx` (falldata.contracts.protective contract, see policy/export.py).
 """
 
 from __future__ import annotations

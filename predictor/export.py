@@ -24,7 +24,7 @@ from predictor.models import GRUPredictor, WindowMLP
 OPSET = 17
 
 
-class StreamingPredictor(nn.Module):
+class StreamingGraph(nn.Module):
     """One step of `model` on raw features, with the normaliser folded in."""
 
     def __init__(self, model: nn.Module, normalizer: Normalizer):
@@ -48,7 +48,7 @@ class StreamingPredictor(nn.Module):
 
 
 def onnx_bytes(model: nn.Module, normalizer: Normalizer) -> bytes:
-    stream = StreamingPredictor(model, normalizer).eval()
+    stream = StreamingGraph(model, normalizer).eval()
     example = (torch.zeros(1, model.n_features), torch.zeros(1, 1, model.state_size))
     buffer = io.BytesIO()
     with warnings.catch_warnings():

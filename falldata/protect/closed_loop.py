@@ -31,7 +31,6 @@ from typing import Sequence
 import numpy as np
 
 from falldata.contracts.predictor import StreamingPredictor
-from falldata.contracts.protective import frames_from_recording
 from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy
 from falldata.dataset.layout import atomic_write_json
 from falldata.dataset.reader import open_dataset
@@ -41,7 +40,7 @@ from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
 from falldata.protect.controllers import check_controller_name, make_controller
 from falldata.protect.eval_damage import eval_damage
-from falldata.protect.init_states import Candidate, write_init_set
+from falldata.protect.init_states import CANDIDATE_COLUMNS, recorded_candidate, write_init_set
 from falldata.sim.columns import Feature, frame_features
 from falldata.sim.config import GenerateConfig
 from falldata.sim.executors import InlineExecutor, ProcessExecutor, WorkerSetup, shard_episode_ids
@@ -68,6 +67,7 @@ class _Watch:
     probs: list
     active: list
     controller: object = None
+    ids: np.ndarray | None = None          # the controller's actuator ids in this env's model
 
 
 class ProtectionHook:
@@ -178,6 +178,8 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
                      policy: str = "ppo", progress: bool = False, log=print) -> dict:
     """Closed-loop protection over `episodes` perturbed episodes; writes OUT/{unprotected,protected,switch_states}."""
     check_controller_name(controller)
+    if controller == "nominal":
+        raise FalldataError("--protect nominal is the unprotected twin itself; choose damping, default-pose or PATH.onnx")
     out_dir = Path(out_dir)
     if (out_dir / "protect_summary.json").exists():
         raise FalldataError(f"{out_dir} already holds a closed-loop run; choose a new directory")
@@ -238,21 +240,16 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
 
     # 4. Damage from each switch state before impact: protective controller vs nominal continuing.
     log("[3/4] switch states")
-    order = np.arange(len(robot.joint_names))
+    manifest_joints = list(twin.manifest["robot"]["joint_names"])
+    order = np.array([manifest_joints.index(j) for j in robot.joint_names])
     candidates = []
     for i in [i for i in falls if before_impact(i)]:
         k = engaged_at[i]
-        frames = twin.episode_frames(i, ["physics_state", "observation.pelvis_roll_pitch", "observation.base_ang_vel",
-                                         "observation.projected_gravity", "observation.state",
-                                         "observation.joint_vel", "observation.policy_input"])
-        candidates.append(Candidate(
-            physics_state=frames["physics_state"][k],
-            actor_history=frames_from_recording(frames, order, pol.contract.default_joint_pos, k),
-            factors_json=twin_rows[i]["factors_json"],
-            nominal_policy_input=frames["observation.policy_input"][k],
-            provenance={"episode_index": i, "frame_index": k, "time_s": k * CONTROL_DT_S, "fall_prob": float("nan"),
-                        "time_to_impact_s": twin_rows[i]["impact_time_s"] - k * CONTROL_DT_S},
-        ))
+        frames = twin.episode_frames(i, list(CANDIDATE_COLUMNS))
+        candidates.append(recorded_candidate(frames, order, pol.contract.default_joint_pos, k, twin_rows[i]["factors_json"], {
+            "episode_index": i, "frame_index": k, "time_s": k * CONTROL_DT_S,
+            "fall_prob": float(protected[i].frames["protect.fall_prob"][k]),
+            "time_to_impact_s": twin_rows[i]["impact_time_s"] - k * CONTROL_DT_S}))
     damage = None
     if candidates:
         write_init_set(out_dir / "switch_states", candidates, robot, stage=2,

@@ -31,14 +31,16 @@ import pyarrow.parquet as pq
 
 from falldata import SCHEMA_VERSION, __version__
 from falldata.contracts.predictor import StreamingPredictor
-from falldata.contracts.protective import PROTECTIVE_FRAME_TERMS, PROTECTIVE_HISTORY, frame_from_data, frames_from_recording
+from falldata.contracts.protective import (
+    PROTECTIVE_FRAME_TERMS, PROTECTIVE_HISTORY, RECORDED_FRAME_COLUMNS, frame_from_data, frames_from_recording,
+)
 from falldata.sim.pd import GainScale
 from falldata.damage.metrics import adjacent_bodies
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes, read_json
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
-from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy
+from falldata.contracts.walking import CONTROL_DT_S, OBS_DIM, NominalPolicy
 from falldata.progress import counter
 from falldata.sim.restore import episode_model, mismatch_gain_scale, model_edits, restore_step
 from falldata.sim.robot import RobotModel, build_robot
@@ -102,7 +104,23 @@ class Candidate:
     actor_history: np.ndarray          # [5, 95]
     factors_json: str
     provenance: dict
-    nominal_policy_input: np.ndarray | None = None   # [100] the nominal policy's input at this step
+    nominal_policy_input: np.ndarray | None = None   # [OBS_DIM] the nominal policy's input at this step
+
+
+#: The recorded dataset columns `recorded_candidate` reads.
+CANDIDATE_COLUMNS = ("physics_state", *RECORDED_FRAME_COLUMNS, "observation.policy_input")
+
+
+def recorded_candidate(frames: dict[str, np.ndarray], robot_joint_order: np.ndarray, default_joint_pos: np.ndarray,
+                       step: int, factors_json: str, provenance: dict) -> Candidate:
+    """The init state of recorded step `step` of an episode (`frames`: its CANDIDATE_COLUMNS)."""
+    return Candidate(
+        physics_state=frames["physics_state"][step],
+        actor_history=frames_from_recording(frames, robot_joint_order, default_joint_pos, step),
+        factors_json=factors_json,
+        nominal_policy_input=frames["observation.policy_input"][step],
+        provenance=provenance,
+    )
 
 
 def stage_two_candidates(dataset, robot: RobotModel, predictor: StreamingPredictor, threshold: float,
@@ -112,11 +130,7 @@ def stage_two_candidates(dataset, robot: RobotModel, predictor: StreamingPredict
     falls = episodes.filter(episodes["valid"] & episodes["fell"])
     manifest_joints = list(dataset.manifest["robot"]["joint_names"])
     order = np.array([manifest_joints.index(j) for j in robot.joint_names])
-    columns = sorted(set(predictor.columns) | {
-        "physics_state", "observation.pelvis_roll_pitch", "observation.base_ang_vel",
-        "observation.projected_gravity", "observation.state", "observation.joint_vel", "timestamp",
-        "observation.policy_input",
-    })
+    columns = sorted(set(predictor.columns) | set(CANDIDATE_COLUMNS) | {"timestamp"})
     for row in falls.iter_rows(named=True):
         frames = dataset.episode_frames(row["episode_index"], columns)
         prob = predictor.fall_prob(predictor.features(frames))
@@ -127,17 +141,11 @@ def stage_two_candidates(dataset, robot: RobotModel, predictor: StreamingPredict
             pick = np.linspace(0, len(steps) - 1, max_per_episode).round().astype(int)
             steps = [steps[i] for i in pick]
         for k in steps:
-            yield Candidate(
-                physics_state=frames["physics_state"][k],
-                actor_history=frames_from_recording(frames, order, default_joint_pos, k),
-                factors_json=row["factors_json"],
-                nominal_policy_input=frames["observation.policy_input"][k],
-                provenance={
-                    "episode_index": row["episode_index"], "frame_index": k,
-                    "time_s": float(frames["timestamp"][k]), "fall_prob": float(prob[k]),
-                    "time_to_impact_s": float(row["impact_time_s"] - frames["timestamp"][k]),
-                },
-            )
+            yield recorded_candidate(frames, order, default_joint_pos, k, row["factors_json"], {
+                "episode_index": row["episode_index"], "frame_index": k,
+                "time_s": float(frames["timestamp"][k]), "fall_prob": float(prob[k]),
+                "time_to_impact_s": float(row["impact_time_s"] - frames["timestamp"][k]),
+            })
         if progress is not None:
             progress()
 
@@ -204,8 +212,8 @@ def _states_table(kept: list[Candidate]) -> pa.Table:
         "factors_json": pa.array([c.factors_json for c in kept]),
         # Zeros and has_nominal_input = False where no nominal policy ran before (Stage I).
         "nominal_policy_input": pa.FixedSizeListArray.from_arrays(pa.array(np.concatenate(
-            [np.zeros(100) if c.nominal_policy_input is None else c.nominal_policy_input for c in kept]
-        ).astype(np.float32)), 100),
+            [np.zeros(OBS_DIM) if c.nominal_policy_input is None else c.nominal_policy_input for c in kept]
+        ).astype(np.float32)), OBS_DIM),
         "has_nominal_input": pa.array([c.nominal_policy_input is not None for c in kept]),
     }
     for key in ("episode_index", "frame_index"):

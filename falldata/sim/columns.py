@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import mujoco
 
+from falldata.contracts.walking import OBS_DIM
 from falldata.sim.factors import FACTOR_NAMES
 from falldata.sim.robot import RobotModel
 
@@ -37,7 +38,7 @@ def frame_features(robot: RobotModel) -> dict[str, Feature]:
         "observation.pelvis_roll_pitch": Feature("float32", (2,), ("roll", "pitch"), "rad", "pelvis roll and pitch, world frame"),
         "observation.base_ang_vel": Feature("float32", (3,), ("x", "y", "z"), "rad/s", "pelvis angular velocity, pelvis frame"),
         "observation.projected_gravity": Feature("float32", (3,), ("x", "y", "z"), "1", "gravity direction in the pelvis frame"),
-        "observation.policy_input": Feature("float32", (100,), None, "mixed", "the observation the nominal policy saw (after noise)"),
+        "observation.policy_input": Feature("float32", (OBS_DIM,), None, "mixed", "the observation the nominal policy saw (after noise)"),
         "action": Feature("float32", (len(joints),), joints, "1", "raw nominal-policy action (clipped to +-100)"),
         "pd_target": Feature("float32", (len(joints),), joints, "rad", "PD joint target = default + scale * action, as applied (after delay)"),
         "command": Feature("float32", (3,), ("vx", "vy", "yaw_rate"), "m/s, m/s, rad/s", "velocity command, heading frame"),

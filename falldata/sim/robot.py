@@ -94,7 +94,7 @@ class RobotModel:
         return len(self.joint_names)
 
 
-def _model_hash(model: mujoco.MjModel) -> str:
+def model_hash(model: mujoco.MjModel) -> str:
     size = mujoco.mj_sizeModel(model)
     buffer = np.zeros(size, dtype=np.uint8)
     mujoco.mj_saveModel(model, None, buffer)
@@ -217,7 +217,7 @@ def build_robot(policy: PolicyContract, xml_path: Path | None = None) -> RobotMo
     xml_path = Path(xml_path) if xml_path is not None else default_scene_xml()
     spec = _load_spec(xml_path)
     try:
-        base_hash = _model_hash(spec.copy().compile() if hasattr(spec, "copy") else spec.compile())
+        base_hash = model_hash(spec.copy().compile() if hasattr(spec, "copy") else spec.compile())
     except Exception as exc:
         raise FalldataError(f"robot model {xml_path} does not compile: {str(exc).splitlines()[0]}") from None
     spec = _load_spec(xml_path)

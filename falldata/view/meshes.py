@@ -192,7 +192,7 @@ def _resolve_robot_xml(xml: Path, sha256: str | None) -> Path:
     if sha256:
         # An episode recorded on another machine: the default G1 scene will do if it is the same model.
         from falldata.assets import default_scene_xml
-        from falldata.sim.robot import _model_hash
+        from falldata.sim.robot import model_hash
 
         try:
             default = default_scene_xml()
@@ -200,7 +200,7 @@ def _resolve_robot_xml(xml: Path, sha256: str | None) -> Path:
             default = None
         if default is not None and default.is_file():
             try:
-                same = _model_hash(mujoco.MjModel.from_xml_path(str(default))) == sha256
+                same = model_hash(mujoco.MjModel.from_xml_path(str(default))) == sha256
             except Exception:
                 same = False
             if same:

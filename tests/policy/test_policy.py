@@ -2,7 +2,7 @@
 
 Reward terms on constructed situations (small MJCF scenes and hand-built samples), the
 env's reset / observation contract / domain randomisation on the capsule G1, the ONNX
-export under falldata.protect.controllers' contract, and one PPO update.
+export under falldata.contracts.protective's contract, and one PPO update.
 """
 
 from __future__ import annotations

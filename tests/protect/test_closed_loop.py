@@ -67,6 +67,8 @@ def test_damage_compares_protection_with_nominal(closed_loop):
 def test_bad_input(trained_small, tmp_path):
     with pytest.raises(FalldataError, match="unknown controller"):
         simulate_protect(tmp_path / "x", trained_small[1], "bogus", episodes=1)
+    with pytest.raises(FalldataError, match="unprotected twin"):
+        simulate_protect(tmp_path / "x", trained_small[1], "nominal", episodes=1)
     with pytest.raises(FalldataError, match="threshold"):
         simulate_protect(tmp_path / "x", trained_small[1], "damping", episodes=1, threshold=1.5)
     assert not (tmp_path / "x").exists()
