@@ -40,7 +40,11 @@ def tilt_gravity(gravity: np.ndarray, bias_rad: float, axis_direction_rad: float
     """`gravity` rotated by `bias_rad` about the horizontal axis at `axis_direction_rad` (Rodrigues)."""
     axis = np.array([np.cos(axis_direction_rad), np.sin(axis_direction_rad), 0.0])
     c, s = np.cos(bias_rad), np.sin(bias_rad)
-    return gravity * c + np.cross(axis, gravity) * s + axis * (axis @ gravity) * (1.0 - c)
+    # axis x gravity written out: np.cross's own operations, without its ~0.2 ms of axis handling
+    # (this runs every control step of every noisy episode).
+    (a0, a1, a2), (b0, b1, b2) = axis, gravity
+    cross = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+    return gravity * c + cross * s + axis * (axis @ gravity) * (1.0 - c)
 
 
 class SensorNoise(FailureFactor):
