@@ -24,7 +24,7 @@ from falldata.dataset.storage import Storage
 from falldata.dataset.writer import DatasetWriter
 from falldata.errors import FalldataError
 from falldata.progress import Progress
-from falldata.sim.executors import InlineExecutor, ProcessExecutor, RayExecutor, WorkerSetup, shard_episode_ids
+from falldata.sim.executors import RayExecutor, WorkerSetup, run_shards, shard_episode_ids
 from falldata.sim.factors.cooccurrence import load_table, read_settings_file
 from falldata.sim.columns import frame_features
 from falldata.contracts.walking import NominalPolicy
@@ -161,16 +161,9 @@ def generate_dataset(
             next_shard += 1
 
     setup = WorkerSetup(policy=policy, robot_xml=robot_xml, config=config, n_envs=min(episodes_per_shard, 16))
-    if executor == "ray":
-        runner = RayExecutor(setup, ray_address, on_episode)
-    elif workers == 1:
-        runner = InlineExecutor(setup, on_episode)
-    else:
-        runner = ProcessExecutor(setup, workers, on_episode)
     try:
-        runner.run(next_shards, writer.add)
+        run_shards(setup, next_shards, writer.add, on_episode, workers, executor, ray_address)
     finally:
-        runner.close()
         bar.close()
         writer.close()
     writer.finalize()

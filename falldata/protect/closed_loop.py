@@ -43,7 +43,7 @@ from falldata.protect.eval_damage import eval_damage
 from falldata.protect.init_states import CANDIDATE_COLUMNS, recorded_candidate, write_init_set
 from falldata.sim.columns import Feature, frame_features
 from falldata.sim.config import GenerateConfig
-from falldata.sim.executors import InlineExecutor, ProcessExecutor, WorkerSetup, shard_episode_ids
+from falldata.sim.executors import WorkerSetup, run_shards
 from falldata.sim.pd import GainScale, actuator_ids, apply_pd_gains
 from falldata.sim.robot import RobotModel, build_robot
 from falldata.sim.simulator import EpisodeResult, SimEnv
@@ -128,14 +128,14 @@ def engage_step(result: EpisodeResult) -> int | None:
     return int(np.argmax(active)) if active.any() else None
 
 
-def simulate_protected(config: GenerateConfig, policy: str, protection: Protection, episodes: int,
-                       workers: int) -> list[EpisodeResult]:
-    """Episodes 0..episodes-1 of `config` under `protection`, in episode order."""
+def simulate_protected(writer: DatasetWriter, config: GenerateConfig, policy: str, protection: Protection,
+                       episodes: int, workers: int) -> dict[int, tuple[int, float] | None]:
+    """Episodes 0..episodes-1 of `config` under `protection`, written through `writer` shard by
+    shard; per episode, its switch (step, fall_prob there), or None where protection never engaged."""
     setup = WorkerSetup(policy=policy, robot_xml=None, config=config,
                         n_envs=min(config.episodes_per_shard, 16), action_hook=protection)
-    n_shards = -(-episodes // config.episodes_per_shard)
-    pending = iter(range(n_shards))
-    results: dict[int, list] = {}
+    pending = iter(range(-(-episodes // config.episodes_per_shard)))
+    switches: dict[int, tuple[int, float] | None] = {}
 
     def next_shards(capacity: int):
         for _ in range(max(capacity, 0)):
@@ -144,20 +144,15 @@ def simulate_protected(config: GenerateConfig, policy: str, protection: Protecti
                 return
             yield shard, episodes
 
-    def deliver(shard_index: int, shard_results: list) -> None:
-        results[shard_index] = shard_results
+    def deliver(shard_index: int, results: list) -> None:
+        for result in results:
+            k = engage_step(result)
+            switches[result.spec.episode_index] = (
+                None if k is None else (k, float(result.frames["protect.fall_prob"][k])))
+        writer.add(shard_index, results)
 
-    runner = InlineExecutor(setup, lambda fell: None) if workers <= 1 else ProcessExecutor(
-        setup, workers, lambda fell: None)
-    try:
-        runner.run(next_shards, deliver)
-    finally:
-        runner.close()
-    ordered = [r for shard in range(n_shards) for r in results[shard]]
-    assert [r.spec.episode_index for r in ordered] == list(range(episodes))
-    assert all(len(shard_results) == len(shard_episode_ids(shard, config.episodes_per_shard, episodes))
-               for shard, shard_results in results.items())
-    return ordered
+    run_shards(setup, next_shards, deliver, lambda fell: None, workers)
+    return switches
 
 
 def first_alarms(dataset, predictor: StreamingPredictor, threshold: float) -> dict[int, int | None]:
@@ -209,10 +204,8 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
         "closed_loop": {"predictor_run": str(Path(predictor_run).absolute()), "threshold": threshold,
                         "controller": controller}})
     writer.open()
-    protected = simulate_protected(config, policy, protection, episodes, workers or os.cpu_count() or 1)
-    engaged_at = {r.spec.episode_index: engage_step(r) for r in protected}
-    for shard, first in enumerate(range(0, episodes, config.episodes_per_shard)):
-        writer.add(shard, protected[first: first + config.episodes_per_shard])
+    switches = simulate_protected(writer, config, policy, protection, episodes, workers or os.cpu_count() or 1)
+    engaged_at = {i: None if s is None else s[0] for i, s in switches.items()}
     writer.finalize()
 
     # 3. Engagement statistics against the twins.
@@ -248,7 +241,7 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
         frames = twin.episode_frames(i, list(CANDIDATE_COLUMNS))
         candidates.append(recorded_candidate(frames, order, pol.contract.default_joint_pos, k, twin_rows[i]["factors_json"], {
             "episode_index": i, "frame_index": k, "time_s": k * CONTROL_DT_S,
-            "fall_prob": float(protected[i].frames["protect.fall_prob"][k]),
+            "fall_prob": switches[i][1],
             "time_to_impact_s": twin_rows[i]["impact_time_s"] - k * CONTROL_DT_S}))
     damage = None
     if candidates:

@@ -175,3 +175,19 @@ class RayExecutor:
     def close(self) -> None:
         if self.started_here:
             self.ray.shutdown()
+
+
+def run_shards(setup: WorkerSetup, next_shards, deliver, on_episode: Callable[[bool], None], workers: int,
+               executor: str = "process", ray_address: str | None = None) -> None:
+    """Simulate the (shard, episode limit) tasks `next_shards(capacity)` hands out and `deliver`
+    each (shard_index, results): on Ray, in this process (workers=1) or in `workers` processes."""
+    if executor == "ray":
+        runner = RayExecutor(setup, ray_address, on_episode)
+    elif workers == 1:
+        runner = InlineExecutor(setup, on_episode)
+    else:
+        runner = ProcessExecutor(setup, workers, on_episode)
+    try:
+        runner.run(next_shards, deliver)
+    finally:
+        runner.close()
