@@ -78,6 +78,9 @@ class ProtectionHook:
         self.predictor, self.controller_name, self.threshold = predictor, controller_name, threshold
         self.robot, self.contract = robot, policy.contract
         self.watch: dict[int, _Watch] = {}
+        #: One controller per env slot, reused across its episodes (`reset` starts each afresh),
+        #: so that an ONNX policy's session is loaded once per slot, not once per engagement.
+        self.controllers: dict[int, object] = {}
 
     def start(self, env: SimEnv) -> None:
         self.watch[env.slot] = _Watch(self.predictor.initial_hidden(), [], [])
@@ -92,7 +95,9 @@ class ProtectionHook:
             prob = float(prob[0])
             watch.probs.append(prob)
             if watch.controller is None and prob >= self.threshold:
-                watch.controller = make_controller(self.controller_name)
+                if env.slot not in self.controllers:
+                    self.controllers[env.slot] = make_controller(self.controller_name)
+                watch.controller = self.controllers[env.slot]
                 watch.ids = actuator_ids(robot, env.model)
                 watch.controller.reset(env.model, env.data, robot)
             watch.active.append(watch.controller is not None)

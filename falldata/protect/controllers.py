@@ -228,23 +228,21 @@ def make_baseline(name: str, policy: NominalPolicy | None = None, **nominal_opti
     raise FalldataError(f"unknown baseline {name!r}; choose one of {', '.join(BASELINES)}")
 
 
-def check_controller_name(name: str) -> None:
-    """Refuse, in one line and before any work starts, a name `make_controller` would not resolve."""
-    if name in BASELINES:
-        return
-    if name.endswith(".onnx"):
-        OnnxController(name)         # refuses a missing or mismatched file now, not in a worker
-        return
-    raise FalldataError(f"unknown controller {name!r}: use {', '.join(BASELINES)} or PATH.onnx")
-
-
 def make_controller(name: str, policy: NominalPolicy | None = None, **nominal_options) -> ProtectiveController:
     """The controller a CLI name means: a baseline (`nominal` needs the walking policy and takes
     NominalController's options) or an exported protective policy, PATH.onnx."""
     if name in BASELINES:
         return make_baseline(name, policy, **nominal_options)
-    check_controller_name(name)
-    return OnnxController(name)
+    if name.endswith(".onnx"):
+        return OnnxController(name)
+    raise FalldataError(f"unknown controller {name!r}: use {', '.join(BASELINES)} or PATH.onnx")
+
+
+def check_controller_name(name: str) -> None:
+    """Refuse, in one line and before any work starts, a name `make_controller` would not resolve
+    (a PATH.onnx is loaded once, so a missing or mismatched file fails now, not in a worker)."""
+    if name not in BASELINES:
+        make_controller(name)
 
 
 # -- exported protective policy ---------------------------------------------------------------
