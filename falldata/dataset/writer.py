@@ -1,6 +1,6 @@
 """Write a dataset: simulated episodes into shards, the shards and manifests onto storage.
 
-`write_shard` turns one shard's episodes into its three files (frame table, episode table,
+`encode_shard` turns one shard's episodes into its three files (frame table, episode table,
 partial stats), each written atomically (temp + rename); the episode table is written last
 and marks the shard complete. `DatasetWriter` owns a whole dataset while it is generated:
 create or resume it, add shards in shard order, save the manifests, finalize.
@@ -28,7 +28,7 @@ from falldata.sim.factors import FACTOR_NAMES
 from falldata.sim.columns import INDEX_FEATURES, Feature
 from falldata.sim.simulator import EpisodeResult
 
-__all__ = ["TASK", "DatasetWriter", "encode_shard", "write_shard"]
+__all__ = ["TASK", "DatasetWriter", "encode_shard"]
 
 
 def _arrow_type(feature: Feature) -> pa.DataType:
@@ -188,13 +188,6 @@ def _store_shard(storage: Storage, shard_index: int, payloads: dict) -> None:
     files = shard_files(shard_index)
     for key in ("data", "stats", "episodes"):           # episodes last: marks the shard complete
         storage.write_atomic(files[key], payloads[key])
-
-
-def write_shard(storage: Storage, shard_index: int, results, features, first_index, policy_sha256, robot_sha256) -> dict:
-    """Write shard `shard_index`; returns its manifest entry."""
-    payloads, entry = encode_shard(shard_index, results, features, first_index, policy_sha256, robot_sha256)
-    _store_shard(storage, shard_index, payloads)
-    return entry
 
 
 def _to_stderr(message: str) -> None:
