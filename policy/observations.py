@@ -14,19 +14,18 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from falldata.contracts.protective import FRAME_SLICES, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, protective_frame
+from falldata.contracts.protective import (
+    FRAME_SLICES, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, frame_from_data, protective_frame,
+)
 from policy.config import NoiseConfig
 
 CRITIC_EXTRA_TERMS = (("root_pos", 3), ("root_lin_vel", 3), ("com_pos", 3), ("progress", 1))
 CRITIC_DIM = PROTECTIVE_FRAME_DIM * PROTECTIVE_HISTORY + sum(s for _, s in CRITIC_EXTRA_TERMS)
 
 
-#: One contract frame from (possibly noisy) measurements (the deployed controller's own builder).
-frame = protective_frame
-
-
 def clean_frame(data: mujoco.MjData, qpos_adr, dof_adr, default_q, action) -> np.ndarray:
-    return frame(data.qpos[3:7], data.qvel[3:6], data.qpos[qpos_adr] - default_q, data.qvel[dof_adr], action)
+    """The noise-free contract frame: what the deployed controller builds (frame_from_data)."""
+    return frame_from_data(data, qpos_adr, dof_adr, default_q, action)
 
 
 def noisy_frame(data: mujoco.MjData, qpos_adr, dof_adr, default_q, action, noise: NoiseConfig,
@@ -36,9 +35,9 @@ def noisy_frame(data: mujoco.MjData, qpos_adr, dof_adr, default_q, action, noise
     n = len(qpos_adr)
     quat = data.qpos[3:7] + rng.uniform(-noise.quat, noise.quat, 4)
     quat /= np.linalg.norm(quat)
-    out = frame(quat, data.qvel[3:6] + rng.uniform(-noise.ang_vel_rad_s, noise.ang_vel_rad_s, 3),
-                data.qpos[qpos_adr] - default_q + rng.uniform(-noise.joint_pos_rad, noise.joint_pos_rad, n),
-                data.qvel[dof_adr] + rng.uniform(-noise.joint_vel_rad_s, noise.joint_vel_rad_s, n), action)
+    out = protective_frame(quat, data.qvel[3:6] + rng.uniform(-noise.ang_vel_rad_s, noise.ang_vel_rad_s, 3),
+                           data.qpos[qpos_adr] - default_q + rng.uniform(-noise.joint_pos_rad, noise.joint_pos_rad, n),
+                           data.qvel[dof_adr] + rng.uniform(-noise.joint_vel_rad_s, noise.joint_vel_rad_s, n), action)
     out[FRAME_SLICES["projected_gravity"]] += rng.uniform(-noise.gravity, noise.gravity, 3)
     return out
 
