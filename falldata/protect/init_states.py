@@ -69,13 +69,6 @@ class StageOneConfig:
     root_ang_speed_rad_s: float = 1.0     # root angular velocity ~ U[-x, x] per axis
 
 
-# -- the actor's view of a state -------------------------------------------------------------
-def actor_frame(data: mujoco.MjData, robot: RobotModel, default_joint_pos: np.ndarray,
-                previous_action: np.ndarray | None = None) -> np.ndarray:
-    """One frame of the protective policy's observation (falldata.contracts.protective)."""
-    return frame_from_data(data, robot.qpos_adr, robot.dof_adr, default_joint_pos, previous_action)
-
-
 # -- validity ------------------------------------------------------------------------------------
 def rejection_reason(model: mujoco.MjModel, data: mujoco.MjData, adjacent: np.ndarray,
                      config: ValidityConfig) -> str | None:
@@ -190,7 +183,7 @@ def stage_one_candidates(robot: RobotModel, n_states: int, seed: int, default_jo
         mujoco.mj_forward(model, data)
         state = np.zeros(mujoco.mj_stateSize(model, PHYSICS_STATE_SPEC))
         mujoco.mj_getState(model, data, state, PHYSICS_STATE_SPEC)
-        frame = actor_frame(data, robot, default_joint_pos)
+        frame = frame_from_data(data, robot.qpos_adr, robot.dof_adr, default_joint_pos)
         yield Candidate(
             physics_state=state,
             actor_history=np.stack([frame] * PROTECTIVE_HISTORY),
