@@ -47,7 +47,8 @@ from falldata.sim.restore import apply_model_edits, model_edits  # noqa: E402
 from falldata.sim.columns import PHYSICS_STATE_SPEC  # noqa: E402
 from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy  # noqa: E402
 from falldata.sim.robot import SUBSTEPS, build_robot  # noqa: E402
-from falldata.sim.simulator import MUTABLE_MODEL_FIELDS, FallSimulator  # noqa: E402
+from falldata.sim.restore import MUTABLE_MODEL_FIELDS  # noqa: E402
+from falldata.sim.simulator import FallSimulator  # noqa: E402
 
 PAPER_TRAJECTORIES = 81_920
 TARGET_RATIO = 0.8

@@ -37,7 +37,7 @@ from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S
 from falldata.sim.restore import apply_model_edits
 from falldata.sim.robot import ROOT_BODY, SUBSTEPS, RobotModel
-from falldata.sim.simulator import MUTABLE_MODEL_FIELDS
+from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from policy.config import EnvConfig
 from policy.init_sets import InitPool, pool_from_set, stage_one_pool
 from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, noisy_frame

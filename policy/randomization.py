@@ -15,7 +15,7 @@ import numpy as np
 
 from policy.config import RandomizationConfig
 
-#: Model fields `apply_randomization` writes beyond the factors' (falldata.sim.simulator.MUTABLE_MODEL_FIELDS).
+#: Model fields `apply_randomization` writes beyond the factors' (falldata.sim.restore.MUTABLE_MODEL_FIELDS).
 RANDOMIZED_MODEL_FIELDS = ("body_mass", "geom_solref", "pair_friction", "pair_solref", "jnt_range")
 
 

@@ -169,11 +169,17 @@ def adjacent_bodies(model: mujoco.MjModel) -> np.ndarray:
 # -- per-step quantities -----------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class ContactSet:
-    """The step's active contacts, their force on geom2 (world frame, N) and what they touch."""
+    """The step's active contacts of one or more simulations, their force on geom2 (world
+    frame, N) and what they touch; `sim` says whose (row in the batch, 0 for one simulation)."""
 
     geom: np.ndarray          # [k, 2]
     force_world_n: np.ndarray  # [k, 3] force exerted on geom2 (geom1 gets the opposite)
     normal_force_n: np.ndarray  # [k]
+    sim: np.ndarray = None     # [k] int, row of the contact's simulation
+
+    def __post_init__(self):
+        if self.sim is None:
+            object.__setattr__(self, "sim", np.zeros(len(self.geom), dtype=np.int64))
 
 
 def contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> ContactSet:
@@ -183,49 +189,81 @@ def contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> ContactSet:
     pyramidal cones store edge forces f_j, with normal = sum f_j and tangent i =
     (f_2i - f_2i+1) * mu_i (MuJoCo's mju_decodePyramid).
     """
-    con = data.contact
-    active = np.flatnonzero(con.efc_address[: data.ncon] >= 0)
-    k = len(active)
+    return contact_forces_batch(model, [data])
+
+
+def contact_forces_batch(model: mujoco.MjModel, datas: Sequence[mujoco.MjData]) -> ContactSet:
+    """`contact_forces` of several simulations of one model structure at once (decoded in one
+    pass over all their contacts, so the numpy work is per step, not per simulation)."""
+    geoms, adrs, dims, frames, frictions, sims, efcs = [], [], [], [], [], [], []
+    offset = 0
+    for row, data in enumerate(datas):
+        con = data.contact
+        ncon = data.ncon
+        adr = con.efc_address[:ncon]
+        active = adr >= 0
+        if ncon and active.any():
+            geoms.append(con.geom[:ncon][active])
+            adrs.append(adr[active] + offset)
+            dims.append(con.dim[:ncon][active])
+            frames.append(con.frame[:ncon][active])
+            frictions.append(con.friction[:ncon, :2][active])
+            sims.append(np.full(int(active.sum()), row, dtype=np.int64))
+        efcs.append(data.efc_force)
+        offset += len(data.efc_force)
+    if not geoms:
+        empty = np.zeros((0, 3))
+        return ContactSet(np.zeros((0, 2), dtype=np.int32), empty, np.zeros(0), np.zeros(0, dtype=np.int64))
+    geom, adr, dim = np.concatenate(geoms), np.concatenate(adrs), np.concatenate(dims)
+    efc = np.concatenate(efcs) if len(efcs) > 1 else efcs[0]
+    k = len(adr)
     local = np.zeros((k, 3))
-    if k:
-        adr, dim = con.efc_address[active], con.dim[active]
-        efc = data.efc_force
-        if model.opt.cone == _ELLIPTIC:
-            for d in np.unique(dim):
-                sel = dim == d
-                width = min(int(d), 3)
-                local[sel, :width] = efc[adr[sel, None] + np.arange(width)]
-        else:
-            for d in np.unique(dim):
-                sel = dim == d
-                if d == 1:
-                    local[sel, 0] = efc[adr[sel]]
-                    continue
-                edges = efc[adr[sel, None] + np.arange(2 * (int(d) - 1))]
-                mu = con.friction[active[sel], :2]
-                local[sel, 0] = edges.sum(axis=1)
-                local[sel, 1] = (edges[:, 0] - edges[:, 1]) * mu[:, 0]
-                local[sel, 2] = (edges[:, 2] - edges[:, 3]) * mu[:, 1]
-    frame = con.frame[active].reshape(k, 3, 3)      # rows: normal, tangent 1, tangent 2
+    if model.opt.cone == _ELLIPTIC:
+        for d in np.unique(dim):
+            sel = dim == d
+            width = min(int(d), 3)
+            local[sel, :width] = efc[adr[sel, None] + np.arange(width)]
+    else:
+        friction = np.concatenate(frictions)
+        for d in np.unique(dim):
+            sel = dim == d
+            if d == 1:
+                local[sel, 0] = efc[adr[sel]]
+                continue
+            edges = efc[adr[sel, None] + np.arange(2 * (int(d) - 1))]
+            mu = friction[sel]
+            local[sel, 0] = edges.sum(axis=1)
+            local[sel, 1] = (edges[:, 0] - edges[:, 1]) * mu[:, 0]
+            local[sel, 2] = (edges[:, 2] - edges[:, 3]) * mu[:, 1]
+    frame = np.concatenate(frames).reshape(k, 3, 3)   # rows: normal, tangent 1, tangent 2
     world = np.einsum("ki,kij->kj", local, frame)
-    return ContactSet(geom=con.geom[active].copy(), force_world_n=world, normal_force_n=local[:, 0])
+    return ContactSet(geom=geom, force_world_n=world, normal_force_n=local[:, 0], sim=np.concatenate(sims))
 
 
-def link_ground_forces(contacts: ContactSet, layout: DamageLayout, n_links: int) -> np.ndarray:
-    """[L, 3] net ground reaction force on each link, world frame (N)."""
-    out = np.zeros((n_links, 3))
+def _norm3(v: np.ndarray) -> np.ndarray:
+    """|v| over the last axis of 3, the same floating-point operations for any leading shape."""
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return np.sqrt(x * x + y * y + z * z)
+
+
+def link_ground_forces(contacts: ContactSet, layout: DamageLayout, n_links: int, n_sims: int | None = None) -> np.ndarray:
+    """[L, 3] net ground reaction force on each link, world frame (N); [n_sims, L, 3] when
+    `n_sims` is given (contacts of several simulations, `contacts.sim`)."""
+    out = np.zeros(((n_sims or 1) * n_links, 3))
     g1, g2 = contacts.geom[:, 0], contacts.geom[:, 1]
+    base = contacts.sim * n_links
     # geom1 on the ground, geom2 on a link: the link gets +force; the other way round, -force.
     on_g2 = layout.geom_is_ground[g1] & (layout.geom_link[g2] >= 0)
     on_g1 = layout.geom_is_ground[g2] & (layout.geom_link[g1] >= 0)
-    np.add.at(out, layout.geom_link[g2[on_g2]], contacts.force_world_n[on_g2])
-    np.add.at(out, layout.geom_link[g1[on_g1]], -contacts.force_world_n[on_g1])
-    return out
+    np.add.at(out, base[on_g2] + layout.geom_link[g2[on_g2]], contacts.force_world_n[on_g2])
+    np.add.at(out, base[on_g1] + layout.geom_link[g1[on_g1]], -contacts.force_world_n[on_g1])
+    return out.reshape(n_sims, n_links, 3) if n_sims is not None else out
 
 
-def ground_impulse_ns(link_forces_n: np.ndarray, timestep_s: float) -> float:
-    """|total ground reaction force on the robot| * dt (N*s)."""
-    return float(np.linalg.norm(link_forces_n.sum(axis=0)) * timestep_s)
+def ground_impulse_ns(link_forces_n: np.ndarray, timestep_s: float) -> float | np.ndarray:
+    """|total ground reaction force on the robot| * dt (N*s), from [L, 3] (a float) or [n, L, 3] ([n])."""
+    impulse = _norm3(link_forces_n.sum(axis=-2)) * timestep_s
+    return float(impulse) if impulse.ndim == 0 else impulse
 
 
 def _non_adjacent(contacts: ContactSet, model: mujoco.MjModel, layout: DamageLayout) -> np.ndarray:
@@ -233,22 +271,28 @@ def _non_adjacent(contacts: ContactSet, model: mujoco.MjModel, layout: DamageLay
     return ~layout.adjacent[bodies[:, 0], bodies[:, 1]]
 
 
-def self_contact_force_n(contacts: ContactSet, model: mujoco.MjModel, layout: DamageLayout) -> float:
-    """Largest |force| of one contact between two non-adjacent links of the robot (N)."""
+def self_contact_force_n(contacts: ContactSet, model: mujoco.MjModel, layout: DamageLayout,
+                         n_sims: int | None = None) -> float | np.ndarray:
+    """Largest |force| of one contact between two non-adjacent links of the robot (N); [n_sims]
+    for contacts of several simulations."""
     links = layout.geom_link[contacts.geom]
     mask = (links >= 0).all(axis=1) & _non_adjacent(contacts, model, layout)
-    return float(np.linalg.norm(contacts.force_world_n[mask], axis=1).max(initial=0.0))
+    out = np.zeros(n_sims or 1)
+    np.maximum.at(out, contacts.sim[mask], _norm3(contacts.force_world_n[mask]))
+    return out if n_sims is not None else float(out[0])
 
 
-def illegal_contact_parts(contacts: ContactSet, model: mujoco.MjModel, layout: DamageLayout) -> np.ndarray:
-    """[parts] bool: the protected part touches the ground or a non-adjacent link this step."""
-    out = np.zeros(len(layout.part_names), dtype=bool)
+def illegal_contact_parts(contacts: ContactSet, model: mujoco.MjModel, layout: DamageLayout,
+                          n_sims: int | None = None) -> np.ndarray:
+    """[parts] bool: the protected part touches the ground or a non-adjacent link this step
+    ([n_sims, parts] for contacts of several simulations)."""
+    out = np.zeros((n_sims or 1, len(layout.part_names)), dtype=bool)
     parts = layout.geom_part[contacts.geom]                       # [k, 2]
     touching = (contacts.normal_force_n > CONTACT_FORCE_EPS_N) & _non_adjacent(contacts, model, layout)
     for side in (0, 1):
         hit = touching & (parts[:, side] >= 0)
-        out[parts[hit, side]] = True
-    return out
+        out[contacts.sim[hit], parts[hit, side]] = True
+    return out if n_sims is not None else out[0]
 
 
 def joint_load_torques_nm(data: mujoco.MjData, layout: DamageLayout) -> np.ndarray:
@@ -276,20 +320,27 @@ def joint_reaction_forces_n(model: mujoco.MjModel, data: mujoco.MjData, layout: 
     """
     if not data.flg_rnepost:
         mujoco.mj_rnePostConstraint(model, data)
-    return np.linalg.norm(data.cfrc_int[layout.link_body_ids, 3:6], axis=1)
+    return _norm3(data.cfrc_int[layout.link_body_ids, 3:6])
 
 
 def joint_limit_violations(data: mujoco.MjData, layout: DamageLayout) -> int:
     """Number of limited joints beyond their position range (by more than the tolerance)."""
-    q = data.qpos[layout.qpos_adr]
+    return int(_limit_violations(data.qpos[layout.qpos_adr], layout))
+
+
+def _limit_violations(q: np.ndarray, layout: DamageLayout) -> np.ndarray:
+    """[...] number of limited joints beyond their range, from joint positions [..., J]."""
     low = q < layout.joint_range[:, 0] - layout.limit_tolerance
     high = q > layout.joint_range[:, 1] + layout.limit_tolerance
-    return int(((low | high) & layout.joint_limited).sum())
+    return ((low | high) & layout.joint_limited).sum(axis=-1)
 
 
 @dataclass(frozen=True, eq=False)
 class StepDamage:
-    """Everything the metrics need from one sim step (also the raw material of a reward)."""
+    """Everything the metrics need from one sim step (also the raw material of a reward).
+
+    From `measure_steps` every field has a leading [n] axis, one row per simulation.
+    """
 
     link_ground_force_n: np.ndarray     # [L, 3] world frame
     ground_impulse_ns: float
@@ -300,20 +351,40 @@ class StepDamage:
     joint_reaction_force_n: np.ndarray  # [L]
     n_limit_violations: int
 
+    def row(self, k: int) -> "StepDamage":
+        """Simulation `k`'s step of a batched StepDamage."""
+        return StepDamage(
+            self.link_ground_force_n[k], float(self.ground_impulse_ns[k]), float(self.self_contact_force_n[k]),
+            self.illegal_parts[k], self.joint_torque_nm[k], self.joint_limit_torque_nm[k],
+            self.joint_reaction_force_n[k], int(self.n_limit_violations[k]),
+        )
+
 
 def measure_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> StepDamage:
     """The damage quantities of the step mj_step just took (forces are the step's own)."""
-    contacts = contact_forces(model, data)
-    forces = link_ground_forces(contacts, layout, len(layout.link_body_ids))
+    return measure_steps([model], [data], layout).row(0)
+
+
+def measure_steps(models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData], layout: DamageLayout) -> StepDamage:
+    """`measure_step` for n simulations of one model structure (each its own model copy, e.g.
+    with factor edits), every field with a leading [n] axis; the same numbers as n calls."""
+    model, n = models[0], len(datas)
+    contacts = contact_forces_batch(model, datas)
+    forces = link_ground_forces(contacts, layout, len(layout.link_body_ids), n)
+    for m, d in zip(models, datas):
+        if not d.flg_rnepost:
+            mujoco.mj_rnePostConstraint(m, d)
+    qpos = np.stack([d.qpos for d in datas])
+    cfrc = np.stack([d.cfrc_int for d in datas])
     return StepDamage(
         link_ground_force_n=forces,
         ground_impulse_ns=ground_impulse_ns(forces, model.opt.timestep),
-        self_contact_force_n=self_contact_force_n(contacts, model, layout),
-        illegal_parts=illegal_contact_parts(contacts, model, layout),
-        joint_torque_nm=joint_load_torques_nm(data, layout),
-        joint_limit_torque_nm=joint_limit_torques_nm(model, data, layout),
-        joint_reaction_force_n=joint_reaction_forces_n(model, data, layout),
-        n_limit_violations=joint_limit_violations(data, layout),
+        self_contact_force_n=self_contact_force_n(contacts, model, layout, n),
+        illegal_parts=illegal_contact_parts(contacts, model, layout, n),
+        joint_torque_nm=np.stack([d.qfrc_constraint for d in datas])[:, layout.dof_adr],
+        joint_limit_torque_nm=np.stack([joint_limit_torques_nm(m, d, layout) for m, d in zip(models, datas)]),
+        joint_reaction_force_n=_norm3(cfrc[:, layout.link_body_ids, 3:6]),
+        n_limit_violations=_limit_violations(qpos[:, layout.qpos_adr], layout),
     )
 
 
@@ -345,66 +416,88 @@ class DamageMetrics:
 
 
 class DamageAccumulator:
-    """Running peaks of one trial; call `update(data)` after every mj_step, then `metrics()`."""
+    """Running peaks of `n_trials` trials (default one) stepped in lockstep.
 
-    def __init__(self, layout: DamageLayout, model: mujoco.MjModel):
-        self.layout, self.model = layout, model
+    One trial: call `update(data)` after every mj_step, then `metrics()`. Several:
+    `update_batch(models, datas, rows)` after every substep of the trials in `rows` (their
+    model copies and data), then `metrics(k)` per trial. Both run the same batched code.
+    """
+
+    def __init__(self, layout: DamageLayout, model: mujoco.MjModel, n_trials: int = 1):
+        self.layout, self.model, self.n_trials = layout, model, n_trials
         self.reset()
 
-    def reset(self) -> None:
-        n_joints, n_links, n_parts = len(self.layout.dof_adr), len(self.layout.link_body_ids), len(self.layout.part_names)
-        self._torque = np.zeros(n_joints)
-        self._limit_torque = np.zeros(n_joints)
-        self._reaction = np.zeros(n_links)
-        self._contact = np.zeros(n_links)
-        self._impulse = 0.0
-        self._impulse_sum = 0.0
-        self._self_contact = 0.0
-        self._n_limit = 0
-        self._illegal_steps = 0
-        self._part_steps = np.zeros(n_parts, dtype=np.int64)
-        self._events = 0
-        self._was_illegal = np.zeros(n_parts, dtype=bool)
-        self._steps = 0
+    def reset(self, rows=None) -> None:
+        """Start trials `rows` (default all) afresh."""
+        n, layout = self.n_trials, self.layout
+        n_joints, n_links, n_parts = len(layout.dof_adr), len(layout.link_body_ids), len(layout.part_names)
+        if rows is None or not hasattr(self, "_torque"):
+            self._torque = np.zeros((n, n_joints))
+            self._limit_torque = np.zeros((n, n_joints))
+            self._reaction = np.zeros((n, n_links))
+            self._contact = np.zeros((n, n_links))
+            self._impulse = np.zeros(n)
+            self._impulse_sum = np.zeros(n)
+            self._self_contact = np.zeros(n)
+            self._n_limit = np.zeros(n, dtype=np.int64)
+            self._illegal_steps = np.zeros(n, dtype=np.int64)
+            self._part_steps = np.zeros((n, n_parts), dtype=np.int64)
+            self._events = np.zeros(n, dtype=np.int64)
+            self._was_illegal = np.zeros((n, n_parts), dtype=bool)
+            self._steps = np.zeros(n, dtype=np.int64)
+            return
+        for array in (self._torque, self._limit_torque, self._reaction, self._contact, self._impulse,
+                      self._impulse_sum, self._self_contact, self._n_limit, self._illegal_steps, self._part_steps,
+                      self._events, self._was_illegal, self._steps):
+            array[rows] = 0
 
     def update(self, data: mujoco.MjData) -> StepDamage:
-        step = measure_step(self.model, data, self.layout)
-        np.maximum(self._torque, np.abs(step.joint_torque_nm), out=self._torque)
-        np.maximum(self._limit_torque, np.abs(step.joint_limit_torque_nm), out=self._limit_torque)
-        np.maximum(self._reaction, step.joint_reaction_force_n, out=self._reaction)
-        np.maximum(self._contact, np.linalg.norm(step.link_ground_force_n, axis=1), out=self._contact)
-        self._impulse = max(self._impulse, step.ground_impulse_ns)
-        self._impulse_sum += step.ground_impulse_ns
-        self._self_contact = max(self._self_contact, step.self_contact_force_n)
-        self._n_limit = max(self._n_limit, step.n_limit_violations)
-        self._illegal_steps += int(step.illegal_parts.any())
-        self._part_steps += step.illegal_parts
-        self._events += int((step.illegal_parts & ~self._was_illegal).sum())
-        self._was_illegal = step.illegal_parts
-        self._steps += 1
+        """One trial's step (the accumulator's own model)."""
+        return self.update_batch([self.model], [data], np.zeros(1, dtype=np.int64)).row(0)
+
+    def update_batch(self, models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData], rows) -> StepDamage:
+        """The step just taken by trials `rows` ([n] indices, in the order of `datas`)."""
+        step = measure_steps(models, datas, self.layout)
+        rows = np.asarray(rows)
+        self._torque[rows] = np.maximum(self._torque[rows], np.abs(step.joint_torque_nm))
+        self._limit_torque[rows] = np.maximum(self._limit_torque[rows], np.abs(step.joint_limit_torque_nm))
+        self._reaction[rows] = np.maximum(self._reaction[rows], step.joint_reaction_force_n)
+        self._contact[rows] = np.maximum(self._contact[rows], _norm3(step.link_ground_force_n))
+        self._impulse[rows] = np.maximum(self._impulse[rows], step.ground_impulse_ns)
+        self._impulse_sum[rows] += step.ground_impulse_ns
+        self._self_contact[rows] = np.maximum(self._self_contact[rows], step.self_contact_force_n)
+        self._n_limit[rows] = np.maximum(self._n_limit[rows], step.n_limit_violations)
+        illegal = step.illegal_parts
+        self._illegal_steps[rows] += illegal.any(axis=1)
+        self._part_steps[rows] += illegal
+        self._events[rows] += (illegal & ~self._was_illegal[rows]).sum(axis=1)
+        self._was_illegal[rows] = illegal
+        self._steps[rows] += 1
         return step
 
-    def metrics(self) -> DamageMetrics:
-        if self._steps == 0:
+    def metrics(self, k: int = 0) -> DamageMetrics:
+        """Trial `k`'s peaks."""
+        if self._steps[k] == 0:
             raise FalldataError("no simulation steps were measured: call update(data) after each mj_step")
+        torque = self._torque[k]
         return DamageMetrics(
-            max_joint_torque_nm=float(self._torque.max(initial=0.0)),
-            max_joint_reaction_force_n=float(self._reaction.max(initial=0.0)),
-            max_contact_force_n=float(self._contact.max(initial=0.0)),
-            max_step_ground_impulse_ns=self._impulse,
-            cumulative_ground_impulse_ns=self._impulse_sum,
-            illegal_contact=self._illegal_steps > 0,
-            illegal_contact_steps=self._illegal_steps,
-            illegal_contact_events=self._events,
-            max_joint_limit_violations=self._n_limit,
-            max_torque_ratio=torque_ratio(self._torque, self.layout.torque_limit_nm),
-            max_limit_torque_nm=float(self._limit_torque.max(initial=0.0)),
-            max_self_contact_force_n=self._self_contact,
-            n_sim_steps=self._steps,
-            joint_torque_peak_nm=self._torque.copy(),
-            joint_reaction_peak_n=self._reaction.copy(),
-            contact_force_peak_n=self._contact.copy(),
-            illegal_steps_by_part=dict(zip(self.layout.part_names, self._part_steps.tolist())),
+            max_joint_torque_nm=float(torque.max(initial=0.0)),
+            max_joint_reaction_force_n=float(self._reaction[k].max(initial=0.0)),
+            max_contact_force_n=float(self._contact[k].max(initial=0.0)),
+            max_step_ground_impulse_ns=float(self._impulse[k]),
+            cumulative_ground_impulse_ns=float(self._impulse_sum[k]),
+            illegal_contact=bool(self._illegal_steps[k] > 0),
+            illegal_contact_steps=int(self._illegal_steps[k]),
+            illegal_contact_events=int(self._events[k]),
+            max_joint_limit_violations=int(self._n_limit[k]),
+            max_torque_ratio=torque_ratio(torque, self.layout.torque_limit_nm),
+            max_limit_torque_nm=float(self._limit_torque[k].max(initial=0.0)),
+            max_self_contact_force_n=float(self._self_contact[k]),
+            n_sim_steps=int(self._steps[k]),
+            joint_torque_peak_nm=torque.copy(),
+            joint_reaction_peak_n=self._reaction[k].copy(),
+            contact_force_peak_n=self._contact[k].copy(),
+            illegal_steps_by_part=dict(zip(self.layout.part_names, self._part_steps[k].tolist())),
         )
 
 

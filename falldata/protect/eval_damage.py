@@ -4,7 +4,8 @@ Each trial switches to the controller at the init state and runs the paper's pro
 episode (40 control steps at 50 Hz, PD at 200 Hz); the metrics are falldata.damage.metrics's. A
 state of an episode with dynamics mismatch keeps it: the controller's gains are multiplied
 by the state's stiffness/damping scales (falldata.protect.init_states.state_gain_scales).
-Trials run in worker processes (each builds the robot once); results are the paper's
+Trials run in worker processes (each builds the robot once), TRIALS_PER_TASK at a time in
+lockstep on model copies and data the worker reuses (falldata.protect.rollout); results are the paper's
 table, one row per controller, as Markdown and JSON, every trial in `trials.parquet`, and,
 with two or more controllers, each one's paired difference to the first (same states,
 95% bootstrap interval).
@@ -12,34 +13,32 @@ with two or more controllers, each one's paired difference to the first (same st
 
 from __future__ import annotations
 
+import copy
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pyarrow as pa
 
 from falldata.protect.controllers import check_controller_name, make_controller
-from falldata.protect.rollout import rollout_protective_episode
+from falldata.protect.rollout import ProtectiveTrial, rollout_protective_episodes
 from falldata.damage.tables import TABLE_COLUMNS, format_paired_table, format_table, paired_difference, summarise
-from falldata.damage.metrics import DamageAccumulator, DamageLayout
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
 from falldata.errors import FalldataError
 from falldata.protect.init_states import open_init_states, state_gain_scales
 from falldata.contracts.walking import NominalPolicy
 from falldata.progress import counter
-from falldata.sim.restore import episode_model, restore_step
+from falldata.sim.restore import apply_model_edits, reset_model, restore_step
 from falldata.sim.robot import build_robot
 
 
-def _controller(name: str, policy: NominalPolicy, nominal_input: np.ndarray | None):
-    """The trial's controller; `nominal` continues from the recorded policy input when there is one."""
-    if name == "nominal":
-        return make_controller(name, policy, observation_history=nominal_input)
-    return make_controller(name, policy)
-
+#: Trials a worker runs in lockstep (one task). Fixed, so that a trial's batch does not depend
+#: on the worker count (trials do not interact anyway: see rollout_protective_episodes).
+TRIALS_PER_TASK = 16
 
 _WORKER: dict = {}
 
@@ -47,22 +46,43 @@ _WORKER: dict = {}
 def _init_worker(policy_name: str, robot_xml: str | None) -> None:
     policy = NominalPolicy(policy_name)
     robot = build_robot(policy.contract, robot_xml)
-    _WORKER.update(policy=policy, robot=robot)
+    _WORKER.update(policy=policy, robot=robot, slots=[], controllers={})
+
+
+def _slot(k: int) -> tuple:
+    """Worker slot k's (model copy, data), made once and reused by every task."""
+    slots, robot = _WORKER["slots"], _WORKER["robot"]
+    while len(slots) <= k:
+        model = copy.deepcopy(robot.model)
+        slots.append((model, mujoco.MjData(model)))
+    return slots[k]
+
+
+def _controller(name: str, k: int, nominal_input: np.ndarray | None):
+    """Slot k's controller: `nominal` continues from the recorded policy input when there is one;
+    a PATH.onnx policy is loaded once per slot and reset by each trial."""
+    policy = _WORKER["policy"]
+    if name == "nominal":
+        return make_controller(name, policy, observation_history=nominal_input)
+    key = (name, k)
+    if key not in _WORKER["controllers"]:
+        _WORKER["controllers"][key] = make_controller(name, policy)
+    return _WORKER["controllers"][key]
 
 
 def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
-    policy, robot = _WORKER["policy"], _WORKER["robot"]
-    results = []
-    for row in rows:
-        model = episode_model(robot, row["factors_json"], row["time_s"])
-        data = restore_step(model, row["physics_state"])
+    """One task: the rows' trials in lockstep on the worker's slots."""
+    robot = _WORKER["robot"]
+    trials = []
+    for k, row in enumerate(rows):
+        model, data = _slot(k)
+        reset_model(robot, model)
+        apply_model_edits(robot, model, row["factors_json"], row["time_s"])
+        restore_step(model, row["physics_state"], data)
         nominal_input = row["nominal_policy_input"][None] if row["has_nominal_input"] else None
-        controller = _controller(controller_name, policy, nominal_input)
-        accumulator = DamageAccumulator(DamageLayout.from_robot(robot), model)
-        metrics = rollout_protective_episode(robot, model, data, controller, accumulator=accumulator,
-                                             gain_scale=row["gain_scale"])
-        results.append({k: v for k, v in asdict(metrics).items() if np.isscalar(v)})
-    return results
+        trials.append(ProtectiveTrial(model, data, _controller(controller_name, k, nominal_input), row["gain_scale"]))
+    metrics = rollout_protective_episodes(robot, trials)
+    return [{key: v for key, v in asdict(m).items() if np.isscalar(v)} for m in metrics]
 
 
 def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = None, limit: int | None = None,
@@ -85,8 +105,7 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
     rows = [{**{key: states[key][i] for key in ("physics_state", "factors_json", "time_s", "nominal_policy_input",
                                                 "has_nominal_input")}, "gain_scale": scales[i]} for i in range(n)]
     workers = max(1, workers or os.cpu_count() or 1)
-    chunk = max(1, min(32, n // (4 * workers) or 1))
-    batches = [rows[i: i + chunk] for i in range(0, n, chunk)]
+    batches = [rows[i: i + TRIALS_PER_TASK] for i in range(0, n, TRIALS_PER_TASK)]
     summaries: dict[str, dict] = {}
     per_controller: dict[str, list[dict]] = {}
     context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")

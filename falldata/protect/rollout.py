@@ -2,12 +2,17 @@
 
 40 control steps at 50 Hz (PROTECTIVE_EPISODE_STEPS), each a PD command held for 4 MuJoCo
 substeps of 5 ms; the damage accumulator (falldata.damage.metrics) sees every substep.
-Used by eval-damage, the closed loop's switch states and policy/ evaluation.
+`rollout_protective_episodes` runs many trials in lockstep: each its own model copy and
+data, stepped by mj_step, and the damage of all of them measured by one batched pass per
+substep (the per-step numpy work is what a trial costs beyond MuJoCo's step, so it is
+shared); `rollout_protective_episode` is a batch of one. Used by eval-damage, the closed
+loop's switch states and policy/ evaluation.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from typing import Sequence
 
 import mujoco
 import numpy as np
@@ -19,6 +24,84 @@ from falldata.protect.controllers import ProtectiveController
 from falldata.sim.pd import NO_GAIN_SCALE, GainScale, actuator_ids, apply_pd_command
 from falldata.sim.robot import SUBSTEPS, RobotModel
 
+_BADQACC = mujoco.mjtWarning.mjWARN_BADQACC
+
+
+@dataclass
+class ProtectiveTrial:
+    """One trial: the env's own model copy (its PD gains are edited during the episode and
+    restored after it), its data at the switch state, the controller, and the state's dynamics
+    mismatch (falldata.sim.restore.mismatch_gain_scale), which multiplies every command's gains."""
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    controller: ProtectiveController
+    gain_scale: GainScale = NO_GAIN_SCALE
+
+
+def _finite(data: mujoco.MjData) -> bool:
+    return bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
+
+
+def rollout_protective_episodes(
+    robot: RobotModel,
+    trials: Sequence[ProtectiveTrial],
+    n_steps: int = PROTECTIVE_EPISODE_STEPS,
+    accumulator: DamageAccumulator | None = None,
+) -> list[DamageMetrics]:
+    """Switch each trial to its controller at its current state, run n_steps x 4 substeps in
+    lockstep, return each trial's damage (in the order of `trials`).
+
+    A trial whose simulation diverges (MuJoCo's bad-qacc warning, or a non-finite state,
+    which also stops its stepping) comes back with `diverged` set; eval-damage leaves it out
+    of the tables and counts it. The trials do not interact: each one's numbers are those it
+    gets alone. `accumulator` (reset here) defaults to the robot's layout (all bodies, 29
+    joints, head and hands protected) for len(trials) trials. The states are used as they
+    are, without mj_forward, so that a state restored with mj_setState continues bit-exactly.
+    """
+    if n_steps < 1:
+        raise FalldataError(f"a protective episode needs at least one control step, got {n_steps}")
+    if not trials:
+        return []
+    models = [t.model for t in trials]
+    datas = [t.data for t in trials]
+    acc = accumulator if accumulator is not None else DamageAccumulator(
+        DamageLayout.from_robot(robot), models[0], len(trials))
+    if acc.n_trials != len(trials):
+        raise FalldataError(f"the damage accumulator holds {acc.n_trials} trials, {len(trials)} were given")
+    acc.reset()
+    ids = actuator_ids(robot, models[0])
+    saved = [(m.actuator_gainprm[ids].copy(), m.actuator_biasprm[ids].copy()) for m in models]
+    warnings_before = [d.warning[_BADQACC].number for d in datas]
+    running = list(range(len(trials)))
+    try:
+        for t in trials:
+            t.controller.reset(t.model, t.data, robot)
+        for _ in range(n_steps):
+            for k in running:
+                t = trials[k]
+                command = t.controller.targets_and_gains(t.model, t.data, robot)
+                apply_pd_command(t.model, t.data, ids, t.gain_scale.apply(command))
+            step_models, step_datas = [models[k] for k in running], [datas[k] for k in running]
+            rows = np.asarray(running)
+            for _ in range(SUBSTEPS):
+                for m, d in zip(step_models, step_datas):
+                    mujoco.mj_step(m, d)
+                acc.update_batch(step_models, step_datas, rows)
+            running = [k for k in running if _finite(datas[k])]      # diverged: flagged below
+            if not running:
+                break
+    finally:
+        for m, (gain, bias) in zip(models, saved):
+            m.actuator_gainprm[ids], m.actuator_biasprm[ids] = gain, bias
+    results = []
+    for k, d in enumerate(datas):
+        metrics = acc.metrics(k)
+        if d.warning[_BADQACC].number > warnings_before[k] or not _finite(d):
+            metrics = replace(metrics, diverged=True)
+        results.append(metrics)
+    return results
+
 
 def rollout_protective_episode(
     robot: RobotModel,
@@ -29,42 +112,9 @@ def rollout_protective_episode(
     accumulator: DamageAccumulator | None = None,
     gain_scale: GainScale = NO_GAIN_SCALE,
 ) -> DamageMetrics:
-    """Switch to `controller` at the current state, run n_steps x 4 substeps, return the damage.
-
-    A trial whose simulation diverges (MuJoCo's bad-qacc warning, or a non-finite state,
-    which also ends it) comes back with `diverged` set; eval-damage leaves it out of the
-    tables and counts it.
-
-    `model` is the env's own copy: its PD gains are edited during the episode and restored
-    after it. Every command's gains are multiplied by `gain_scale`, the state's dynamics
-    mismatch (falldata.sim.restore.mismatch_gain_scale), which the controller's gains would
-    otherwise overwrite. `accumulator` (reset here: one trial per episode) defaults to the robot's
-    layout (all bodies, 29 joints, head and hands protected). The state is used as it is,
-    without mj_forward, so that a state restored with mj_setState continues bit-exactly.
-    """
-    if n_steps < 1:
-        raise FalldataError(f"a protective episode needs at least one control step, got {n_steps}")
-    acc = accumulator if accumulator is not None else DamageAccumulator(DamageLayout.from_robot(robot), model)
-    if acc.model is not model:
+    """One trial of `rollout_protective_episodes`: `controller` from the current state of
+    (`model`, `data`), the env's own model copy. `accumulator` must be made for `model`."""
+    if accumulator is not None and accumulator.model is not model:
         raise FalldataError("the damage accumulator was made for another model than the one being stepped")
-    acc.reset()
-    ids = actuator_ids(robot, model)
-    saved = model.actuator_gainprm[ids].copy(), model.actuator_biasprm[ids].copy()
-    badqacc = data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
-    warnings_before = badqacc.number
-    try:
-        controller.reset(model, data, robot)
-        for step in range(n_steps):
-            apply_pd_command(model, data, ids, gain_scale.apply(controller.targets_and_gains(model, data, robot)))
-            for _ in range(SUBSTEPS):
-                mujoco.mj_step(model, data)
-                acc.update(data)
-            if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
-                break                                   # diverged: flagged below, stepping stops
-    finally:
-        model.actuator_gainprm[ids], model.actuator_biasprm[ids] = saved
-    metrics = acc.metrics()
-    finite = bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
-    if badqacc.number > warnings_before or not finite:
-        metrics = replace(metrics, diverged=True)
-    return metrics
+    return rollout_protective_episodes(robot, [ProtectiveTrial(model, data, controller, gain_scale)], n_steps,
+                                       accumulator)[0]

@@ -29,6 +29,12 @@ from falldata.sim.robot import RobotModel
 
 
 MODEL_EDITING_FACTORS = ("foot_trip", "dynamics_mismatch", "foot_slip")
+#: Model fields that factors (and the PD of a protective controller) may change; the simulator
+#: restores them from the pristine model before each episode, `reset_model` likewise.
+MUTABLE_MODEL_FIELDS = (
+    "actuator_gainprm", "actuator_biasprm", "body_ipos", "geom_pos", "geom_size", "geom_quat",
+    "geom_aabb", "geom_rbound", "geom_contype", "geom_conaffinity", "hfield_data", "geom_friction",
+)
 
 
 def _edits_model_at(factor: dict, time_s: float) -> bool:
@@ -60,6 +66,12 @@ def episode_model(robot: RobotModel, factors_json: str, time_s: float) -> mujoco
     return model
 
 
+def reset_model(robot: RobotModel, model: mujoco.MjModel) -> None:
+    """Set `model` (a copy of robot.model) back to pristine: MUTABLE_MODEL_FIELDS from robot.model."""
+    for name in MUTABLE_MODEL_FIELDS:
+        getattr(model, name)[...] = getattr(robot.model, name)
+
+
 def apply_model_edits(robot: RobotModel, model: mujoco.MjModel, factors_json: str, time_s: float) -> None:
     """Apply, in place, the edits in force at `time_s` to `model` (whose edited fields are pristine)."""
     for factor in model_edits(factors_json, time_s):
@@ -78,14 +90,18 @@ def mismatch_gain_scale(factors_json: str, time_s: float) -> GainScale:
     return GainScale.of_mismatches(f["params"] for f in edits if f["name"] == "dynamics_mismatch")
 
 
-def restore_step(model: mujoco.MjModel, physics_state: np.ndarray) -> mujoco.MjData:
-    """New MjData in the recorded state (derived quantities computed by mj_forward)."""
+def restore_step(model: mujoco.MjModel, physics_state: np.ndarray, data: mujoco.MjData | None = None) -> mujoco.MjData:
+    """MjData in the recorded state (derived quantities computed by mj_forward): `data` reset
+    and reused when given (the same numbers as a new one), else a new MjData."""
     state = np.asarray(physics_state, dtype=np.float64)
     expected = mujoco.mj_stateSize(model, PHYSICS_STATE_SPEC)
     if state.shape != (expected,) or not np.isfinite(state).all():
         raise FalldataError(f"a recorded state does not restore on this model: {state.shape[0] if state.ndim else 0} "
                             f"values (finite: {bool(np.isfinite(state).all())}), the model needs {expected}")
-    data = mujoco.MjData(model)
+    if data is None:
+        data = mujoco.MjData(model)
+    else:
+        mujoco.mj_resetData(model, data)
     mujoco.mj_setState(model, data, state, PHYSICS_STATE_SPEC)
     mujoco.mj_forward(model, data)
     return data

@@ -43,13 +43,9 @@ from falldata.sim.factors import FACTOR_NAMES, EnvContext, FailureFactor, Propri
 from falldata.sim.falls import FallConfirmer, pelvis_tilt_rad
 from falldata.sim.columns import PHYSICS_STATE_SPEC, Feature, step_buffers
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy, build_observation
+from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from falldata.sim.robot import SIM_DT_S, SUBSTEPS, RobotModel
 
-#: Model fields that factors may change; restored from the pristine model before each episode.
-MUTABLE_MODEL_FIELDS = (
-    "actuator_gainprm", "actuator_biasprm", "body_ipos", "geom_pos", "geom_size", "geom_quat",
-    "geom_aabb", "geom_rbound", "geom_contype", "geom_conaffinity", "hfield_data", "geom_friction",
-)
 
 _BADQACC = mujoco.mjtWarning.mjWARN_BADQACC
 

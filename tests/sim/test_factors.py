@@ -29,7 +29,8 @@ from falldata.sim.factors.system_delay import SystemDelay
 from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.contracts.walking import CONTROL_DT_S
 from falldata.sim.robot import HFIELD_HALF_SIZE_M, SIM_DT_S, SUBSTEPS
-from falldata.sim.simulator import MUTABLE_MODEL_FIELDS, FallSimulator
+from falldata.sim.restore import MUTABLE_MODEL_FIELDS
+from falldata.sim.simulator import FallSimulator
 
 G = 9.81
 
