@@ -12,8 +12,9 @@ applies the same bound when deployed). Then 4 sim steps of 5 ms with the robot's
 domain randomisation's scales and, for a state of an episode with dynamics mismatch, that
 mismatch's stiffness/damping scales (as falldata.protect.rollout.rollout_protective_episode does).
 Episodes are the paper's fixed 40 control steps from an init state; the episode end is
-terminal (the fall is over: no bootstrap). Envs are stepped in a Python loop, split over
-`threads` worker threads (mj_step releases the GIL).
+terminal (the fall is over: no bootstrap). MuJoCo steps the envs in a loop split over
+`threads` worker threads (mj_step releases the GIL); everything else (targets, the reward
+terms after every substep, regulation terms) runs once per step over all envs as arrays.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from policy.init_sets import InitPool, pool_from_set, stage_one_pool
 from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, noisy_frame
 from policy.randomization import RANDOMIZED_MODEL_FIELDS, apply_randomization, sample_randomization
 from policy.rewards import (
-    IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_substep, regulation_penalties, reward_spec,
+    IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_substeps, regulation_penalties, reward_spec,
     weight_vector,
 )
 from policy.scene import stage_robot
@@ -175,33 +176,51 @@ class FallEnv:
         return self.get_observations()
 
     # -- step -----------------------------------------------------------------------------------
-    def _step_env(self, k: int, action: np.ndarray) -> None:
-        model, data, robot = self.models[k], self.datas[k], self.robot
-        data.ctrl[self.ids] = self.bounded_target(data, action)
-        impact = np.zeros(N_IMPACT)
+    def _step_physics(self, k: int) -> None:
+        mujoco.mj_step(self.models[k], self.datas[k])
+
+    def _step_all(self, actions: np.ndarray) -> None:
+        """One control step of every env: targets, 4 substeps, then penalties and observations.
+
+        MuJoCo steps each env (split over the worker threads); the impact terms of all envs
+        are measured together after each substep (policy.rewards.measure_substeps), and the
+        regulation terms once per step, as arrays over envs.
+        """
+        robot, n = self.robot, self.num_envs
+        q = np.stack([d.qpos[robot.qpos_adr] for d in self.datas])
+        targets = bound_targets(self.default_q + self.config.action_scale * actions, q,
+                                robot.joint_range, self.velocity_limit)
+        for data, target in zip(self.datas, targets):
+            data.ctrl[self.ids] = target
+        impact = np.zeros((n, N_IMPACT))
+        everyone = np.arange(n)
         for _ in range(SUBSTEPS):
-            mujoco.mj_step(model, data)
-            sample = measure_substep(model, data, self.spec)
+            self._parallel(self._step_physics, everyone)
+            sample = measure_substeps(self.models, self.datas, self.spec)
             np.maximum(impact, impact_penalties(sample, self.spec), out=impact)
-            self.episode_peak_force[k] = max(self.episode_peak_force[k], sample.part_force_n.max(initial=0.0))
-            self.episode_illegal[k] |= bool((sample.part_active & self.high_parts).any())
-        if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
-            self.diverged[k] = True
-            self.penalties[k] = 0.0
-            return
-        q, dq = data.qpos[robot.qpos_adr], data.qvel[robot.dof_adr]
-        control = ControlSample(q, dq, (dq - self.prev_dq[k]) / CONTROL_DT_S, action, self.last_action[k])
-        self.penalties[k, :N_IMPACT] = impact
-        self.penalties[k, N_IMPACT:] = regulation_penalties(control, self.spec)
-        self.last_action[k] = action
-        self.prev_dq[k] = dq
-        self.history[k, :-1] = self.history[k, 1:]
-        self.clean_history[k, :-1] = self.clean_history[k, 1:]
-        self.history[k, -1] = noisy_frame(data, robot.qpos_adr, robot.dof_adr, self.default_q, action,
-                                          self.config.noise, self.rngs[k])
-        self.clean_history[k, -1] = clean_frame(data, robot.qpos_adr, robot.dof_adr, self.default_q, action)
-        self.extras_obs[k] = critic_extras(data, self.root_body,
-                                           (int(self.episode_length_buf[k]) + 1) / self.max_episode_length)
+            # fmax/where: a diverged env's NaN forces do not enter the episode statistics.
+            np.fmax(self.episode_peak_force, sample.part_force_n.max(axis=1, initial=0.0), out=self.episode_peak_force)
+            self.episode_illegal |= (sample.part_active & self.high_parts).any(axis=1)
+        qpos = np.stack([d.qpos for d in self.datas])
+        qvel = np.stack([d.qvel for d in self.datas])
+        self.diverged[:] = ~(np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1))
+        q, dq = qpos[:, robot.qpos_adr], qvel[:, robot.dof_adr]
+        control = ControlSample(q, dq, (dq - self.prev_dq) / CONTROL_DT_S, actions, self.last_action)
+        self.penalties[:, :N_IMPACT] = impact
+        self.penalties[:, N_IMPACT:] = regulation_penalties(control, self.spec)
+        ok = ~self.diverged
+        self.penalties[self.diverged] = 0.0
+        self.last_action[ok] = actions[ok]
+        self.prev_dq[ok] = dq[ok]
+        self.history[ok, :-1] = self.history[ok, 1:]
+        self.clean_history[ok, :-1] = self.clean_history[ok, 1:]
+        progress = (self.episode_length_buf.numpy() + 1) / self.max_episode_length
+        for k in np.flatnonzero(ok):
+            data, action = self.datas[k], actions[k]
+            self.history[k, -1] = noisy_frame(data, robot.qpos_adr, robot.dof_adr, self.default_q, action,
+                                              self.config.noise, self.rngs[k])
+            self.clean_history[k, -1] = clean_frame(data, robot.qpos_adr, robot.dof_adr, self.default_q, action)
+            self.extras_obs[k] = critic_extras(data, self.root_body, float(progress[k]))
 
     def bounded_action(self, actions: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(actions, dtype=np.float64), self.action_low, self.action_high)
@@ -212,9 +231,7 @@ class FallEnv:
                              self.robot.joint_range, self.velocity_limit)
 
     def step(self, actions: torch.Tensor):
-        a = self.bounded_action(actions.detach().cpu().numpy())
-        self.diverged[:] = False
-        self._parallel(lambda k: self._step_env(k, a[k]), np.arange(self.num_envs))
+        self._step_all(self.bounded_action(actions.detach().cpu().numpy()))
         terms = self.penalties * self.weights                       # [N, terms], <= 0
         rewards = np.maximum(terms.sum(axis=1), -self.config.reward.clip_per_step)
         self.episode_length_buf += 1

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from falldata.damage.metrics import (
-    CONTACT_FORCE_EPS_N, DamageLayout, contact_forces, joint_load_torques_nm, joint_reaction_forces_n,
+    CONTACT_FORCE_EPS_N, DamageLayout, contact_forces_batch, joint_reaction_forces_n,
 )
 from policy.config import RewardConfig, RewardWeights
 from policy.vulnerability import ContactParts
@@ -52,6 +52,8 @@ def reward_spec(layout: DamageLayout, parts: ContactParts, config: RewardConfig)
 # -- what a sim step gives ---------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class SubstepSample:
+    """One sim step of one env ([P], [L], [J]) or of n envs ([n, P], ... from measure_substeps)."""
+
     part_force_n: np.ndarray        # [P] |net contact force| per part (ground + non-adjacent links)
     part_active: np.ndarray         # [P] bool, in contact
     joint_reaction_n: np.ndarray    # [L]
@@ -64,10 +66,16 @@ def part_contact_forces(model: mujoco.MjModel, data: mujoco.MjData, spec: Reward
     Counts ground contacts and contacts between non-adjacent robot links (each side gets
     its force); contacts between adjacent links are filtered as in falldata.damage.metrics.
     """
-    contacts = contact_forces(model, data)
-    n_parts = len(spec.parts.names)
-    force = np.zeros((n_parts, 3))
-    active = np.zeros(n_parts, dtype=bool)
+    force, active = part_contact_forces_batch(model, [data], spec)
+    return force[0], active[0]
+
+
+def part_contact_forces_batch(model: mujoco.MjModel, datas, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
+    """`part_contact_forces` of n envs of one model structure: [n, P] forces and flags."""
+    contacts = contact_forces_batch(model, datas)
+    n, n_parts = len(datas), len(spec.parts.names)
+    force = np.zeros((n * n_parts, 3))
+    active = np.zeros(n * n_parts, dtype=bool)
     if len(contacts.normal_force_n):
         g = contacts.geom
         bodies = model.geom_bodyid[g]
@@ -75,47 +83,57 @@ def part_contact_forces(model: mujoco.MjModel, data: mujoco.MjData, spec: Reward
         for side, sign in ((1, 1.0), (0, -1.0)):        # the force acts on geom2, its opposite on geom1
             part = spec.parts.geom_part[g[:, side]]
             sel = keep & (part >= 0)
-            np.add.at(force, part[sel], sign * contacts.force_world_n[sel])
-            active[part[sel]] = True
-    return np.linalg.norm(force, axis=1), active
+            rows = contacts.sim[sel] * n_parts + part[sel]
+            np.add.at(force, rows, sign * contacts.force_world_n[sel])
+            active[rows] = True
+    return np.linalg.norm(force, axis=1).reshape(n, n_parts), active.reshape(n, n_parts)
 
 
 def measure_substep(model: mujoco.MjModel, data: mujoco.MjData, spec: RewardSpec) -> SubstepSample:
-    force, active = part_contact_forces(model, data, spec)
-    return SubstepSample(force, active, joint_reaction_forces_n(model, data, spec.layout),
-                         joint_load_torques_nm(data, spec.layout))
+    """The impact terms' inputs after one env's mj_step."""
+    s = measure_substeps([model], [data], spec)
+    return SubstepSample(s.part_force_n[0], s.part_active[0], s.joint_reaction_n[0], s.joint_torque_nm[0])
 
 
-# -- impact terms (per sim step) ------------------------------------------------------------------
-def r_contact(s: SubstepSample, spec: RewardSpec) -> float:
-    """mean over in-contact parts + alpha * max of w_s [f - m g]_+ (kN)."""
-    if not s.part_active.any():
-        return 0.0
-    excess = spec.parts.weight * np.maximum(s.part_force_n - spec.parts.mass_kg * GRAVITY_M_S2, 0.0)
-    excess = excess[s.part_active] / spec.force_unit_n
-    return float(excess.mean() + spec.alpha * excess.max())
+def measure_substeps(models, datas, spec: RewardSpec) -> SubstepSample:
+    """`measure_substep` of n envs at once (each its own model copy): fields [n, ...]."""
+    force, active = part_contact_forces_batch(models[0], datas, spec)
+    reaction = np.stack([joint_reaction_forces_n(m, d, spec.layout) for m, d in zip(models, datas)])
+    torque = np.stack([d.qfrc_constraint for d in datas])[:, spec.layout.dof_adr]
+    return SubstepSample(force, active, reaction, torque)
 
 
-def r_peak_contact(s: SubstepSample, spec: RewardSpec) -> float:
+# -- impact terms (per sim step): each a penalty per env, [...] over the sample's leading axes ------
+def r_contact(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
+    """mean over in-contact parts + alpha * max of w_s [f - m g]_+ (kN); 0 without contact."""
+    excess = spec.parts.weight * np.maximum(s.part_force_n - spec.parts.mass_kg * GRAVITY_M_S2, 0.0) / spec.force_unit_n
+    excess = np.where(s.part_active, excess, 0.0)                     # >= 0: the max needs no mask
+    count = s.part_active.sum(axis=-1)
+    value = excess.sum(axis=-1) / np.maximum(count, 1) + spec.alpha * excess.max(axis=-1, initial=0.0)
+    return np.where(count > 0, value, 0.0)[()]
+
+
+def r_peak_contact(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
     """[max over in-contact parts of f - f_threshold]_+ (kN), every part alike (not in the paper)."""
-    if not s.part_active.any():
-        return 0.0
-    return float(max(s.part_force_n[s.part_active].max() - spec.peak_force_threshold_n, 0.0) / spec.force_unit_n)
+    peak = np.where(s.part_active, s.part_force_n, -np.inf).max(axis=-1, initial=-np.inf)
+    return (np.maximum(peak - spec.peak_force_threshold_n, 0.0) / spec.force_unit_n)[()]
 
 
-def r_joint(s: SubstepSample, spec: RewardSpec) -> float:
+def r_joint(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
     """sum over joints of [f_joint - f_thresh]_+ (kN)."""
-    return float(np.maximum(s.joint_reaction_n - spec.joint_force_threshold_n, 0.0).sum() / spec.force_unit_n)
+    return (np.maximum(s.joint_reaction_n - spec.joint_force_threshold_n, 0.0).sum(axis=-1) / spec.force_unit_n)[()]
 
 
-def r_torque(s: SubstepSample, spec: RewardSpec) -> float:
+def r_torque(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
     """sum over joints of [|tau| / rated - 1]_+ (tau: constraint load torque, motor excluded)."""
-    return float(np.maximum(np.abs(s.joint_torque_nm) / spec.layout.torque_limit_nm - 1.0, 0.0).sum())
+    return np.maximum(np.abs(s.joint_torque_nm) / spec.layout.torque_limit_nm - 1.0, 0.0).sum(axis=-1)[()]
 
 
-# -- regulation terms (per control step) -----------------------------------------------------------
+# -- regulation terms (per control step): each a penalty per env --------------------------------------
 @dataclass(frozen=True, eq=False)
 class ControlSample:
+    """One control step of one env ([J]) or of n envs ([n, J])."""
+
     q: np.ndarray            # [J] rad
     dq: np.ndarray           # [J] rad/s
     ddq: np.ndarray          # [J] rad/s^2, (dq - dq_prev) / control dt
@@ -123,37 +141,43 @@ class ControlSample:
     previous_action: np.ndarray
 
 
-def r_joint_limit(c: ControlSample, spec: RewardSpec) -> float:
-    return float((np.maximum(spec.soft_low - c.q, 0.0) + np.maximum(c.q - spec.soft_high, 0.0)).sum())
+def r_joint_limit(c: ControlSample, spec: RewardSpec) -> np.ndarray:
+    """sum over joints of the distance beyond the soft position range (rad)."""
+    return (np.maximum(spec.soft_low - c.q, 0.0) + np.maximum(c.q - spec.soft_high, 0.0)).sum(axis=-1)[()]
 
 
-def r_joint_vel(c: ControlSample, spec: RewardSpec) -> float:
-    return float(np.square(c.dq).sum())
+def r_joint_vel(c: ControlSample, spec: RewardSpec) -> np.ndarray:
+    """sum of dq^2 ((rad/s)^2)."""
+    return np.square(c.dq).sum(axis=-1)[()]
 
 
-def r_joint_acc(c: ControlSample, spec: RewardSpec) -> float:
-    return float(np.square(c.ddq).sum())
+def r_joint_acc(c: ControlSample, spec: RewardSpec) -> np.ndarray:
+    """sum of ddq^2 ((rad/s^2)^2)."""
+    return np.square(c.ddq).sum(axis=-1)[()]
 
 
-def r_action_rate(c: ControlSample, spec: RewardSpec) -> float:
-    return float(np.square(c.action - c.previous_action).sum())
+def r_action_rate(c: ControlSample, spec: RewardSpec) -> np.ndarray:
+    """sum of (a - a_prev)^2."""
+    return np.square(c.action - c.previous_action).sum(axis=-1)[()]
 
 
-IMPACT_TERMS: dict[str, Callable[[SubstepSample, RewardSpec], float]] = {
+IMPACT_TERMS: dict[str, Callable[[SubstepSample, RewardSpec], np.ndarray]] = {
     "contact": r_contact, "joint": r_joint, "torque": r_torque, "peak_contact": r_peak_contact,
 }
-REGULATION_TERMS: dict[str, Callable[[ControlSample, RewardSpec], float]] = {
+REGULATION_TERMS: dict[str, Callable[[ControlSample, RewardSpec], np.ndarray]] = {
     "joint_limit": r_joint_limit, "joint_vel": r_joint_vel, "joint_acc": r_joint_acc, "action_rate": r_action_rate,
 }
 REWARD_TERMS = {**IMPACT_TERMS, **REGULATION_TERMS}
 
 
 def impact_penalties(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
-    return np.array([fn(s, spec) for fn in IMPACT_TERMS.values()])
+    """[..., len(IMPACT_TERMS)]: every impact term of the sample (per env for a batched one)."""
+    return np.stack([np.asarray(fn(s, spec), dtype=np.float64) for fn in IMPACT_TERMS.values()], axis=-1)
 
 
 def regulation_penalties(c: ControlSample, spec: RewardSpec) -> np.ndarray:
-    return np.array([fn(c, spec) for fn in REGULATION_TERMS.values()])
+    """[..., len(REGULATION_TERMS)]: every regulation term of the sample."""
+    return np.stack([np.asarray(fn(c, spec), dtype=np.float64) for fn in REGULATION_TERMS.values()], axis=-1)
 
 
 def weight_vector(weights: RewardWeights) -> np.ndarray:
