@@ -87,12 +87,15 @@ class ProtectionHook:
 
     def override(self, envs: Sequence[SimEnv], actions: np.ndarray) -> dict[int, np.ndarray]:
         predictor, robot, contract = self.predictor, self.robot, self.contract
+        watches = [self.watch[env.slot] for env in envs]
+        # One predictor call for all envs (a row's result is the one it gets alone: checked
+        # in tests/protect/test_closed_loop.py); each env keeps its own hidden-state slice.
+        columns = {c: np.stack([env.buffers[c][env.step] for env in envs]) for c in predictor.columns}
+        probs, hidden = predictor.step(predictor.features(columns), np.concatenate([w.hidden for w in watches], axis=1))
         replaced = {}
-        for row, env in enumerate(envs):
-            watch, k = self.watch[env.slot], env.step
-            columns = {c: env.buffers[c][k: k + 1] for c in predictor.columns}
-            prob, watch.hidden = predictor.step(predictor.features(columns), watch.hidden)
-            prob = float(prob[0])
+        for row, (env, watch) in enumerate(zip(envs, watches)):
+            watch.hidden = hidden[:, row: row + 1]
+            prob = float(probs[row])
             watch.probs.append(prob)
             if watch.controller is None and prob >= self.threshold:
                 if env.slot not in self.controllers:

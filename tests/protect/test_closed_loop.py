@@ -72,3 +72,19 @@ def test_bad_input(trained_small, tmp_path):
     with pytest.raises(FalldataError, match="threshold"):
         simulate_protect(tmp_path / "x", trained_small[1], "damping", episodes=1, threshold=1.5)
     assert not (tmp_path / "x").exists()
+
+
+def test_batched_predictor_rows_equal_single_streams(trained_small):
+    """The closed loop runs the predictor once per step for all envs: each row must be the
+    number its env would get alone, or the switch would depend on which envs run beside it."""
+    from falldata.contracts.predictor import StreamingPredictor
+
+    predictor = StreamingPredictor(trained_small[1])
+    rng = np.random.default_rng(0)
+    n, n_features = 7, len(predictor.sources)
+    features = rng.normal(size=(n, n_features)).astype(np.float32)
+    hidden = rng.normal(size=(1, n, predictor.state_size)).astype(np.float32)
+    probs, hidden_out = predictor.step(features, hidden)
+    for i in range(n):
+        prob, alone = predictor.step(features[i: i + 1], hidden[:, i: i + 1])
+        assert prob[0] == probs[i] and np.array_equal(alone[0, 0], hidden_out[0, i])
