@@ -1,27 +1,34 @@
-"""What MuJoCo's threaded batch stepping (`mujoco.batch`) offers the simulator: the limits.
+"""MuJoCo stepping limits and every falldata workload, side by side on the same recorded states.
 
-    python bench/engine.py [--episodes N] [--envs E]
+    python bench/engine.py [--episodes N] [--envs E] [--trials T] [--predictor RUN]
 
 On the states a real generation run recorded (N episodes simulated by `FallSimulator`, each
-control step's `physics_state`, with the PD target it applied), one run prints side by side:
+control step's `physics_state`), one run prints:
 
-(a) serial: the simulator's own stepping, a Python loop of `mujoco.mj_step` per env and
-    substep (state restored with mj_setState, the recorded ctrl held over 4 substeps);
+(a) serial: a Python loop of `mujoco.mj_step` per env and substep (state restored with
+    mj_setState, the recorded ctrl held over 4 substeps): what every workload is built on;
 (b) `mujoco.batch.Batch(nsim=E)`, `step(nstep=4)` per control step, on nthread 1 and 2:
     the bare limit of batch stepping (all E envs' rows set from the recording first);
 (c) the same batch stepped one substep per call with the bound `sensordata` and `cfrc_int`
     read after each, which the simulator needs for its per-substep peaks and contact check;
 (d) the cost of mirroring a simulation back into an MjData for Python-side logic:
-    `get_data` (the whole MjData, derived fields included) vs copying the state row alone.
+    `get_data` (the whole MjData, derived fields included) vs copying the state row alone;
+(e) the workloads, each in one process, as sim steps/s (x4 per control step) with the ratio
+    to (b) at nthread 1 and its own unit: the generation pipeline (the run that recorded the
+    states), eval-damage trials (rollout_protective_episodes from T recorded states under
+    damping and the shipped protective policy), the protective-policy env (FallEnv, 64 envs,
+    threads 1 and 2) and, with --predictor, the closed loop (FallSimulator + ProtectionHook
+    under the shipped policy, threshold 0.5), each next to the issue-13 figure it replaces.
 
-Only the stepping is timed; state setting is outside the timers in (a)-(c). Every batch
+Only the stepping is timed in (a)-(c); state setting is outside the timers. Every batch
 result is checked against (a): qpos, sensordata and cfrc_int identical to the last bit.
-Ratios are to (a) measured in this run; absolute rates move with the machine's load.
+Ratios are to numbers measured in this run; absolute rates move with the machine's load.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 import time
@@ -30,29 +37,51 @@ from pathlib import Path
 import mujoco
 import mujoco.batch
 import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from falldata.contracts.protective import (  # noqa: E402
+    PROTECTIVE_ACTION_DIM, PROTECTIVE_EPISODE_STEPS, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY,
+)
 from falldata.contracts.walking import NominalPolicy  # noqa: E402
+from falldata.protect.closed_loop import Protection  # noqa: E402
+from falldata.protect.controllers import make_controller  # noqa: E402
+from falldata.protect.eval_damage import TRIALS_PER_TASK  # noqa: E402
+from falldata.protect.rollout import ProtectiveTrial, rollout_protective_episodes  # noqa: E402
 from falldata.sim.columns import PHYSICS_STATE_SPEC  # noqa: E402
 from falldata.sim.config import GenerateConfig  # noqa: E402
 from falldata.sim.episode import sample_episode  # noqa: E402
 from falldata.sim.factors.cooccurrence import load_table  # noqa: E402
+from falldata.sim.pd import actuator_ids, apply_pd_command  # noqa: E402
+from falldata.sim.restore import MODEL_EDITING_FACTORS, restore_step  # noqa: E402
 from falldata.sim.robot import SUBSTEPS, build_robot  # noqa: E402
 from falldata.sim.simulator import FallSimulator  # noqa: E402
+from policy.config import EnvConfig  # noqa: E402
+from policy.env import FallEnv  # noqa: E402
+from policy.init_sets import InitPool  # noqa: E402
+from policy.scene import stage_robot  # noqa: E402
 
 INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
-def recorded_steps(robot, policy, n_episodes: int, envs: int) -> np.ndarray:
-    """[steps, 136] physics states of a real run (pristine-model episodes only: the batch
-    here steps one shared model, so episodes whose factors edit the model are left out)."""
+def pristine_specs(policy, n_episodes: int) -> list:
+    """Episode specs of a default run whose factors leave the model alone (the batch here
+    steps one shared model, so episodes whose factors edit the model are left out)."""
     config = GenerateConfig(seed=3)
     table = load_table()
     specs = [sample_episode(config, table, policy.contract.command_ranges, i) for i in range(n_episodes)]
-    specs = [s for s in specs if not {d.name for d in s.factors} & {"foot_trip", "dynamics_mismatch", "foot_slip"}]
-    results = FallSimulator(robot, policy, config, envs).run(specs)
-    return np.concatenate([r.frames["physics_state"] for r in results if r.valid])
+    return [s for s in specs if not {d.name for d in s.factors} & set(MODEL_EDITING_FACTORS)]
+
+
+def recorded_steps(robot, policy, specs: list, envs: int) -> tuple[np.ndarray, float]:
+    """([steps, 136] physics states of a real generation run, its seconds; the simulator is
+    built outside the timer, as a worker builds it once)."""
+    simulator = FallSimulator(robot, policy, GenerateConfig(seed=3), envs)
+    began = time.perf_counter()
+    results = simulator.run(specs)
+    seconds = time.perf_counter() - began
+    return np.concatenate([r.frames["physics_state"] for r in results if r.valid]), seconds
 
 
 def as_rows(model, states: np.ndarray) -> np.ndarray:
@@ -100,16 +129,100 @@ def batched(model, rows: np.ndarray, envs: int, nthread: int, per_substep: bool)
     return seconds, [(qpos[i].copy(), sensordata[i].copy(), cfrc[i].copy()) for i in range(envs)], engine
 
 
+#: Issue 13's figures of the paths these workloads replaced (2-core machine, 2026-12-16).
+BEFORE = {
+    "eval-damage": "issue 13: ~8 trials/s on 2 cores",
+    "protective env": "issue 13: ~1,290 env steps/s (README, training)",
+    "closed loop": "issue 13: one env at a time, 200 episodes of simulate --protect in 63 s",
+}
+SHIPPED_POLICY = str(Path(__file__).resolve().parents[1] / "policy" / "pretrained" / "policy.onnx")
+
+
+def _row(label: str, sim_steps_per_s: float, limit: float, unit: str, before: str) -> None:
+    print(f"{label:<33} {sim_steps_per_s:>9,.0f} sim steps/s   {sim_steps_per_s / limit:.2f}x of (b)  "
+          f"{unit}   [{before}]")
+
+
+def held_pose_rate(robot, states: np.ndarray, n_sim_steps: int) -> float:
+    """Sim steps/s of bare mj_step from each state with damping's command held (kp ~ 0, kd = 10,
+    target = q at the start): the stepping a protective workload does, without its Python."""
+    seconds = 0.0
+    ids = actuator_ids(robot, robot.model)
+    for state in states:
+        model = copy.deepcopy(robot.model)
+        data = restore_step(model, state)
+        controller = make_controller("damping")
+        controller.reset(model, data, robot)
+        apply_pd_command(model, data, ids, controller.targets_and_gains(model, data, robot))
+        began = time.perf_counter()
+        for _ in range(n_sim_steps):
+            mujoco.mj_step(model, data)
+        seconds += time.perf_counter() - began
+    return len(states) * n_sim_steps / seconds
+
+
+def eval_damage_rate(robot, states: np.ndarray, n_trials: int) -> tuple[float, float]:
+    """(trials/s, sim steps/s) of rollout_protective_episodes from `n_trials` recorded states,
+    under damping and the shipped policy, TRIALS_PER_TASK at a time (models and data made
+    outside the timer, as an eval-damage worker reuses them)."""
+    picks = states[np.linspace(0, len(states) - 1, n_trials).astype(int)]
+    seconds, trials, sim_steps = 0.0, 0, 0
+    for name in ("damping", SHIPPED_POLICY):
+        controllers = [make_controller(name) for _ in range(TRIALS_PER_TASK)]
+        for start in range(0, n_trials, TRIALS_PER_TASK):
+            batch = []
+            for state, controller in zip(picks[start: start + TRIALS_PER_TASK], controllers):
+                model = copy.deepcopy(robot.model)
+                batch.append(ProtectiveTrial(model, restore_step(model, state), controller))
+            began = time.perf_counter()
+            metrics = rollout_protective_episodes(robot, batch)
+            seconds += time.perf_counter() - began
+            trials += len(metrics)
+            sim_steps += sum(m.n_sim_steps for m in metrics)
+    return trials / seconds, sim_steps / seconds
+
+
+def env_rate(states: np.ndarray, threads: int, n_steps: int = 80) -> float:
+    """Env steps/s of the protective-policy env (stage 2, 64 envs) from the recorded states."""
+    robot = stage_robot(2)
+    n = len(states)
+    pool = InitPool(states, np.zeros((n, PROTECTIVE_HISTORY, PROTECTIVE_FRAME_DIM)), ["[]"] * n,
+                    np.zeros(n), np.full(n, -1))
+    env = FallEnv(EnvConfig(stage=2, num_envs=64, threads=threads), pool, robot)
+    generator = torch.Generator().manual_seed(0)
+    actions = [torch.randn(64, PROTECTIVE_ACTION_DIM, generator=generator) * 0.5 for _ in range(n_steps)]
+    began = time.perf_counter()
+    for action in actions:
+        env.step(action)
+    seconds = time.perf_counter() - began
+    env.close()
+    return n_steps * 64 / seconds
+
+
+def closed_loop_rate(robot, policy, specs: list, predictor_run: str, envs: int) -> tuple[float, int]:
+    """(episodes/s, control steps) of the closed loop's protected run on `specs`."""
+    hook = Protection(predictor_run, SHIPPED_POLICY, 0.5).build(robot, policy)
+    simulator = FallSimulator(robot, policy, GenerateConfig(seed=3), envs, hook=hook)
+    began = time.perf_counter()
+    results = simulator.run(specs)
+    return len(results) / (time.perf_counter() - began), sum(r.length for r in results)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=32, help="episodes simulated to record states (default 32)")
     parser.add_argument("--envs", type=int, default=16, help="simulations per batch (default 16)")
+    parser.add_argument("--trials", type=int, default=64, help="eval-damage trials per controller (default 64)")
+    parser.add_argument("--predictor", type=str, default=None,
+                        help="predictor run directory for the closed loop (e.g. demo_out/predictor); omitted: skipped")
     args = parser.parse_args(argv)
     load = os.getloadavg()[0]
     policy = NominalPolicy()
     robot = build_robot(policy.contract)
     model = robot.model
-    rows = as_rows(model, recorded_steps(robot, policy, args.episodes, args.envs))
+    specs = pristine_specs(policy, args.episodes)
+    states, generate_s = recorded_steps(robot, policy, specs, args.envs)
+    rows = as_rows(model, states)
     n_steps = (len(rows) // args.envs) * args.envs * SUBSTEPS
     print(f"{len(rows):,} recorded control steps ({n_steps:,} sim steps stepped per measurement), "
           f"{args.envs} envs, load {load:.2f}")
@@ -117,9 +230,12 @@ def main(argv=None) -> int:
     serial_s, reference = serial(model, rows, args.envs)
     print(f"(a) serial mj_step loop           {n_steps / serial_s:>9,.0f} sim steps/s   1.00x")
     engine = None
+    limits = {}
     for nthread in (1, 2):
         for per_substep in (False, True):
             seconds, final, engine = batched(model, rows, args.envs, nthread, per_substep)
+            if not per_substep:
+                limits[nthread] = n_steps / seconds
             same = all(all(np.array_equal(x, y) for x, y in zip(a, b)) for a, b in zip(final, reference))
             label = "(c) batch, 4 x step(1) + reads" if per_substep else "(b) batch, step(nstep=4)"
             print(f"{label:<33} {n_steps / seconds:>9,.0f} sim steps/s   {serial_s / seconds:.2f}x  "
@@ -138,6 +254,31 @@ def main(argv=None) -> int:
     step_us = serial_s / (n_steps / SUBSTEPS) * 1e6
     print(f"(d) mirror one sim into an MjData: get_data {get_data_us:.0f} us, state row only {state_us:.1f} us "
           f"(one control step of 4 substeps costs {step_us:.0f} us serially)")
+
+    limit = limits[1]
+    print(f"(e) workloads, one process each; (b) at nthread 1 = {limit:,.0f} sim steps/s")
+    _row("    generation pipeline", len(states) * SUBSTEPS / generate_s, limit,
+         f"{len(specs) / generate_s:.1f} episodes/s", "pipeline/bare ratio, target 0.85")
+    # Protective workloads start from the recorded states but then fall: contact-rich steps
+    # cost MuJoCo more than the walking steps of (b), so each also gets its own bare limit.
+    picks = states[np.linspace(0, len(states) - 1, args.trials).astype(int)]
+    held = held_pose_rate(robot, picks, PROTECTIVE_EPISODE_STEPS * SUBSTEPS)
+    print(f"    bare mj_step of the same {args.trials} states, damping held, {PROTECTIVE_EPISODE_STEPS} steps each: "
+          f"{held:,.0f} sim steps/s = {held / limit:.2f}x of (b)")
+    trials_per_s, trial_steps_per_s = eval_damage_rate(robot, states, args.trials)
+    _row("    eval-damage", trial_steps_per_s, limit, f"{trials_per_s:.1f} trials/s, "
+         f"{trial_steps_per_s / held:.2f}x of bare held", BEFORE["eval-damage"])
+    for threads in (1, 2):
+        env_steps_per_s = env_rate(states, threads)
+        _row(f"    protective env, {threads} thread{'s' if threads > 1 else ''}", env_steps_per_s * SUBSTEPS, limit,
+             f"{env_steps_per_s:,.0f} env steps/s, {env_steps_per_s * SUBSTEPS / held:.2f}x of bare held",
+             BEFORE["protective env"])
+    if args.predictor:
+        episodes_per_s, control_steps = closed_loop_rate(robot, policy, specs, args.predictor, args.envs)
+        _row("    closed loop (protected run)", control_steps * SUBSTEPS * episodes_per_s / len(specs), limit,
+             f"{episodes_per_s:.1f} episodes/s", BEFORE["closed loop"])
+    else:
+        print("    closed loop: skipped (give --predictor RUN, e.g. demo_out/predictor after `make demo`)")
     return 0
 
 

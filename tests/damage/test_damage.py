@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import mujoco
@@ -344,3 +345,36 @@ def test_paired_difference_interval_covers_a_known_shift_and_is_tighter_than_unp
     assert paired_difference(reference, other) == d       # fixed seed
     with pytest.raises(FalldataError):
         paired_difference(reference, other[:10])
+
+
+@pytest.mark.unit
+def test_batched_measurement_equals_each_simulation_measured_alone():
+    """The damage of n simulations measured in one pass (update_batch) is, per simulation, what
+    it gets alone: a resting box, a dropped one, one thrown sideways and one still in the air."""
+    model = _model(FLOOR + _box(0.1, 2.0, "a", 0.0) + _box(0.1, 1.0, "b", 0.6),
+                   option='<flag warmstart="enable"/>')
+    starts = []
+    for k, (za, zb, vx) in enumerate([(0.1, 0.1, 0.0), (0.6, 0.1, 0.0), (0.1, 0.4, 3.0), (2.0, 2.0, 0.0)]):
+        data = mujoco.MjData(model)
+        data.qpos[2], data.qpos[9], data.qvel[6] = za, zb, vx
+        starts.append(data)
+    layout = DamageLayout.from_model(model)
+    alone = []
+    for start in starts:
+        data = copy.deepcopy(start)
+        acc = DamageAccumulator(layout, model)
+        _run(model, data, acc, 150)
+        alone.append(acc.metrics())
+    datas = [copy.deepcopy(s) for s in starts]
+    batch = DamageAccumulator(layout, model, n_trials=len(datas))
+    for _ in range(150):
+        for data in datas:
+            mujoco.mj_step(model, data)
+        batch.update_batch([model] * len(datas), datas, np.arange(len(datas)))
+    for k, single in enumerate(alone):
+        together = batch.metrics(k)
+        for f in dataclasses.fields(single):
+            a, b = getattr(single, f.name), getattr(together, f.name)
+            assert (a == b) if isinstance(a, dict) else np.array_equal(a, b), (k, f.name)
+    assert alone[0].max_contact_force_n != alone[1].max_contact_force_n      # the trials do differ
+    assert alone[3].n_sim_steps == 150 and alone[3].max_contact_force_n > 0  # it landed within 0.75 s

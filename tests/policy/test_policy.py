@@ -320,3 +320,24 @@ def test_train_policy_cli_exports_the_gains_it_trained_with(capsule_robot, tmp_p
     assert json.loads((out / "config.json").read_text())["env"]["leg_waist_kd_nms_per_rad"] == 5.0
     bad = CliRunner().invoke(app, ["train-policy", "--out", str(tmp_path / "bad"), "--leg-waist-kd", "-1"])
     assert bad.exit_code != 0 and not (tmp_path / "bad").exists()
+
+
+def test_reward_terms_of_a_batch_are_each_envs_terms(boxes):
+    """The env evaluates every term once for all envs: row k must be env k's penalty alone."""
+    from policy.rewards import impact_penalties, regulation_penalties
+
+    _, _, parts, spec = boxes
+    rng = np.random.default_rng(0)
+    n, n_parts, n_links, n_joints = 5, len(parts.names), len(spec.layout.link_body_ids), len(spec.layout.dof_adr)
+    force = rng.uniform(0, 4000, (n, n_parts))
+    active = rng.random((n, n_parts)) < 0.5
+    active[0] = False                                                   # one env without contact
+    s = SubstepSample(force, active, rng.uniform(0, 3000, (n, n_links)), rng.normal(0, 50, (n, n_joints)))
+    c = ControlSample(*(rng.normal(size=(n, n_joints)) for _ in range(5)))
+    batch_impact, batch_regulation = impact_penalties(s, spec), regulation_penalties(c, spec)
+    assert batch_impact.shape == (n, 4) and batch_impact[0, 0] == 0.0
+    for k in range(n):
+        one = SubstepSample(force[k], active[k], s.joint_reaction_n[k], s.joint_torque_nm[k])
+        np.testing.assert_allclose(batch_impact[k], impact_penalties(one, spec), rtol=1e-12)
+        one_c = ControlSample(c.q[k], c.dq[k], c.ddq[k], c.action[k], c.previous_action[k])
+        np.testing.assert_allclose(batch_regulation[k], regulation_penalties(one_c, spec), rtol=1e-12)

@@ -400,3 +400,26 @@ def test_a_diverging_protective_episode_is_flagged_not_averaged(g1):
     assert metrics.diverged
     model2, data2 = _env(g1, height_m=2.0, gravity=False)
     assert not rollout_protective_episode(g1, model2, data2, DampingController(), n_steps=5).diverged
+
+
+def test_trials_in_lockstep_equal_trials_run_alone(g1, g1_policy, falling_states):
+    """rollout_protective_episodes: each trial of a batch (mixed controllers, one with a
+    dynamics-mismatch gain scale) gets the numbers it gets alone, to the last bit."""
+    from falldata.protect.rollout import ProtectiveTrial, rollout_protective_episodes
+
+    def trials():
+        out = []
+        for k, (_, state, history) in enumerate(falling_states):
+            name = BASELINES[k % len(BASELINES)]
+            options = {"observation_history": history} if name == "nominal" else {}
+            model, data = _restore(g1, state)
+            out.append(ProtectiveTrial(model, data, make_baseline(name, g1_policy, **options),
+                                       GainScale(0.8, 1.3) if k == 0 else GainScale()))
+        return out
+
+    alone = [rollout_protective_episode(g1, t.model, t.data, t.controller, gain_scale=t.gain_scale) for t in trials()]
+    together = rollout_protective_episodes(g1, trials())
+    assert len(together) == len(alone) >= 2
+    for a, b in zip(alone, together):
+        for name, value in vars(a).items():
+            assert (value == getattr(b, name)) if isinstance(value, dict) else np.array_equal(value, getattr(b, name)), name
