@@ -198,23 +198,26 @@ def contact_forces_batch(model: mujoco.MjModel, datas: Sequence[mujoco.MjData]) 
     geoms, adrs, dims, frames, frictions, sims, efcs = [], [], [], [], [], [], []
     offset = 0
     for row, data in enumerate(datas):
-        con = data.contact
         ncon = data.ncon
-        adr = con.efc_address[:ncon]
-        active = adr >= 0
-        if ncon and active.any():
-            geoms.append(con.geom[:ncon][active])
-            adrs.append(adr[active] + offset)
-            dims.append(con.dim[:ncon][active])
-            frames.append(con.frame[:ncon][active])
-            frictions.append(con.friction[:ncon, :2][active])
-            sims.append(np.full(int(active.sum()), row, dtype=np.int64))
-        efcs.append(data.efc_force)
-        offset += len(data.efc_force)
-    if not geoms:
+        if ncon:
+            con = data.contact
+            adr = con.efc_address[:ncon]
+            adrs.append(np.where(adr >= 0, adr + offset, -1))
+            geoms.append(con.geom[:ncon])
+            dims.append(con.dim[:ncon])
+            frames.append(con.frame[:ncon])
+            frictions.append(con.friction[:ncon])
+            sims.append(np.full(ncon, row, dtype=np.int64))
+        efc = data.efc_force
+        efcs.append(efc)
+        offset += len(efc)
+    adr = np.concatenate(adrs) if adrs else np.zeros(0, dtype=np.int64)
+    active = adr >= 0
+    if not active.any():
         empty = np.zeros((0, 3))
         return ContactSet(np.zeros((0, 2), dtype=np.int32), empty, np.zeros(0), np.zeros(0, dtype=np.int64))
-    geom, adr, dim = np.concatenate(geoms), np.concatenate(adrs), np.concatenate(dims)
+    adr = adr[active]
+    geom, dim = np.concatenate(geoms)[active], np.concatenate(dims)[active]
     efc = np.concatenate(efcs) if len(efcs) > 1 else efcs[0]
     k = len(adr)
     local = np.zeros((k, 3))
@@ -224,7 +227,7 @@ def contact_forces_batch(model: mujoco.MjModel, datas: Sequence[mujoco.MjData]) 
             width = min(int(d), 3)
             local[sel, :width] = efc[adr[sel, None] + np.arange(width)]
     else:
-        friction = np.concatenate(frictions)
+        friction = np.concatenate(frictions)[active, :2]
         for d in np.unique(dim):
             sel = dim == d
             if d == 1:
@@ -235,9 +238,9 @@ def contact_forces_batch(model: mujoco.MjModel, datas: Sequence[mujoco.MjData]) 
             local[sel, 0] = edges.sum(axis=1)
             local[sel, 1] = (edges[:, 0] - edges[:, 1]) * mu[:, 0]
             local[sel, 2] = (edges[:, 2] - edges[:, 3]) * mu[:, 1]
-    frame = np.concatenate(frames).reshape(k, 3, 3)   # rows: normal, tangent 1, tangent 2
+    frame = np.concatenate(frames)[active].reshape(k, 3, 3)   # rows: normal, tangent 1, tangent 2
     world = np.einsum("ki,kij->kj", local, frame)
-    return ContactSet(geom=geom, force_world_n=world, normal_force_n=local[:, 0], sim=np.concatenate(sims))
+    return ContactSet(geom=geom, force_world_n=world, normal_force_n=local[:, 0], sim=np.concatenate(sims)[active])
 
 
 def _norm3(v: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ from falldata.dataset.storage import Storage
 from falldata.dataset.writer import DatasetWriter
 from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
-from falldata.protect.controllers import check_controller_name, make_controller
+from falldata.protect.controllers import check_controller_name, make_controller, step_commands
 from falldata.protect.eval_damage import eval_damage
 from falldata.protect.init_states import CANDIDATE_COLUMNS, recorded_candidate, write_init_set
 from falldata.sim.columns import Feature, frame_features
@@ -104,12 +104,17 @@ class ProtectionHook:
                 watch.ids = actuator_ids(robot, env.model)
                 watch.controller.reset(env.model, env.data, robot)
             watch.active.append(watch.controller is not None)
-            if watch.controller is not None:
-                command = watch.controller.targets_and_gains(env.model, env.data, robot)
-                # Gains now, times the mismatch's scales (the controller's own would drop them);
-                # the target goes through the env's action path (and its latency queue).
-                apply_pd_gains(env.model, watch.ids, mismatch_scale_now(env).apply(command))
-                replaced[row] = (command.target_rad - contract.default_joint_pos) / contract.action_scale
+        protected = [row for row, watch in enumerate(watches) if watch.controller is not None]
+        if not protected:
+            return replaced
+        commands = step_commands([watches[row].controller for row in protected],
+                                 [envs[row].model for row in protected], [envs[row].data for row in protected], robot)
+        for row, command in zip(protected, commands):
+            env = envs[row]
+            # Gains now, times the mismatch's scales (the controller's own would drop them);
+            # the target goes through the env's action path (and its latency queue).
+            apply_pd_gains(env.model, watches[row].ids, mismatch_scale_now(env).apply(command))
+            replaced[row] = (command.target_rad - contract.default_joint_pos) / contract.action_scale
         return replaced
 
     def finish(self, env: SimEnv, result: EpisodeResult) -> None:

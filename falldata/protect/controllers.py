@@ -9,6 +9,9 @@ controller changes gains by editing the env's model copy (actuator_gainprm/biasp
 falldata.sim.pd), which falldata.protect.rollout.rollout_protective_episode does and undoes.
 `make_controller(name)` resolves a CLI name (a baseline or PATH.onnx) for every caller.
 
+`step_commands` serves many controllers at once (lockstep trials, the closed loop's envs):
+those of one policy share one batched ONNX call per step.
+
 Baselines (paper, Table "Qualitative evaluations"):
 - `nominal`: the walking policy simply continues;
 - `default-pose`: hold DEFAULT_POSE (below) with the nominal gains;
@@ -30,7 +33,7 @@ from __future__ import annotations
 import json
 from collections import deque
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, Sequence
 
 import mujoco
 import numpy as np
@@ -161,7 +164,13 @@ class NominalController:
         self._command = self._command.astype(np.float64)
         self._obs = np.zeros((1, OBS_DIM), dtype=np.float32)
 
-    def targets_and_gains(self, model, data, robot) -> PdCommand:
+    @property
+    def batch_key(self) -> int:
+        """Controllers with the same key share one batched policy call (`step_commands`)."""
+        return id(self.policy)
+
+    def observe(self, model, data, robot) -> np.ndarray:
+        """[100] float32: the walking policy's input at this step."""
         c = self.policy.contract
         quat = data.qpos[3:7]
         build_observation(
@@ -169,10 +178,22 @@ class NominalController:
             (data.qpos[robot.qpos_adr] - c.default_joint_pos)[None], data.qvel[robot.dof_adr][None],
             projected_gravity(quat)[None],
         )
-        action = np.clip(self.policy.act(self._obs)[0], -ACTION_CLIP, ACTION_CLIP)
+        return self._obs[0]
+
+    def act_batch(self, observations: np.ndarray) -> np.ndarray:
+        """[n, 100] -> [n, 29] raw actions: one call of the walking policy."""
+        return self.policy.act(observations)
+
+    def command_from_action(self, action: np.ndarray, model, data, robot) -> PdCommand:
+        """This step's command from the policy's raw `action` [29]."""
+        c = self.policy.contract
+        action = np.clip(action, -ACTION_CLIP, ACTION_CLIP)
         self._last_action = action.astype(np.float32)
         self._phase.advance(self._command[None])
         return PdCommand(c.default_joint_pos + c.action_scale * action, c.kp.copy(), c.kd.copy())
+
+    def targets_and_gains(self, model, data, robot) -> PdCommand:
+        return self.command_from_action(self.act_batch(self.observe(model, data, robot)[None])[0], model, data, robot)
 
 
 class DefaultPoseController:
@@ -245,6 +266,28 @@ def check_controller_name(name: str) -> None:
         make_controller(name)
 
 
+def step_commands(controllers: Sequence[ProtectiveController], models: Sequence[mujoco.MjModel],
+                  datas: Sequence[mujoco.MjData], robot: RobotModel) -> list[PdCommand]:
+    """Every controller's `targets_and_gains` for this step, in order. Controllers that run a
+    policy (`observe` / `act_batch` / `command_from_action`) and share a `batch_key` share one batched
+    call: ONNX Runtime computes each row as it would alone (tests/protect/test_controllers.py),
+    so a controller's commands do not depend on the others beside it."""
+    commands: list[PdCommand | None] = [None] * len(controllers)
+    groups: dict = {}
+    for k, controller in enumerate(controllers):
+        key = getattr(controller, "batch_key", None)
+        if key is None:
+            commands[k] = controller.targets_and_gains(models[k], datas[k], robot)
+        else:
+            groups.setdefault(key, []).append(k)
+    for rows in groups.values():
+        observations = np.stack([controllers[k].observe(models[k], datas[k], robot) for k in rows])
+        actions = controllers[rows[0]].act_batch(observations)
+        for k, action in zip(rows, actions):
+            commands[k] = controllers[k].command_from_action(action, models[k], datas[k], robot)
+    return commands
+
+
 # -- exported protective policy ---------------------------------------------------------------
 class OnnxController:
     """An exported protective policy (ONNX) under the contract above."""
@@ -255,6 +298,7 @@ class OnnxController:
         self.path = Path(path)
         if not self.path.is_file():
             raise FalldataError(f"protective policy not found: {self.path}")
+        self._batch_key = ("onnx", str(self.path.resolve()))
         self._session = onnx_session(self.path, f"protective policy {self.path}")
         inputs, outputs = self._session.get_inputs(), self._session.get_outputs()
         if len(inputs) != 1 or not inputs[0].shape or inputs[0].shape[-1] != PROTECTIVE_OBS_DIM:
@@ -294,12 +338,28 @@ class OnnxController:
     def _frame(self, data, robot) -> np.ndarray:
         return frame_from_data(data, robot.qpos_adr, robot.dof_adr, self._default, self._last_action)
 
-    def targets_and_gains(self, model, data, robot) -> PdCommand:
+    @property
+    def batch_key(self) -> tuple:
+        """Controllers of the same policy file share one batched ONNX call (`step_commands`)."""
+        return self._batch_key
+
+    def observe(self, model, data, robot) -> np.ndarray:
+        """[475] float32: this step's frame appended to the history, oldest first."""
         self._history.append(self._frame(data, robot))
-        obs = np.concatenate(self._history).astype(np.float32)[None]
-        self.last_observation = obs[0]
-        action = np.clip(self._session.run(None, {self._input: obs})[0][0], -ACTION_CLIP, ACTION_CLIP)
+        self.last_observation = np.concatenate(self._history).astype(np.float32)
+        return self.last_observation
+
+    def act_batch(self, observations: np.ndarray) -> np.ndarray:
+        """[n, 475] -> [n, 29] raw actions: one ONNX call."""
+        return self._session.run(None, {self._input: np.asarray(observations, dtype=np.float32)})[0]
+
+    def command_from_action(self, action: np.ndarray, model, data, robot) -> PdCommand:
+        """This step's command from the policy's raw `action` [29], bounded by the joint limits."""
+        action = np.clip(action, -ACTION_CLIP, ACTION_CLIP)
         self._last_action = action.astype(np.float64)
         target = bound_targets(self._default + self._scale * self._last_action, data.qpos[robot.qpos_adr],
                                robot.joint_range, self._velocity_limit)
         return PdCommand(target, self._kp, self._kd)
+
+    def targets_and_gains(self, model, data, robot) -> PdCommand:
+        return self.command_from_action(self.act_batch(self.observe(model, data, robot)[None])[0], model, data, robot)

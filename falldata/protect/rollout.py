@@ -4,8 +4,9 @@
 substeps of 5 ms; the damage accumulator (falldata.damage.metrics) sees every substep.
 `rollout_protective_episodes` runs many trials in lockstep: each its own model copy and
 data, stepped by mj_step, and the damage of all of them measured by one batched pass per
-substep (the per-step numpy work is what a trial costs beyond MuJoCo's step, so it is
-shared); `rollout_protective_episode` is a batch of one. Used by eval-damage, the closed
+substep and the controllers of one policy served by one batched call per control step
+(falldata.protect.controllers.step_commands): the per-step work beyond MuJoCo's step is
+shared. `rollout_protective_episode` is a batch of one. Used by eval-damage, the closed
 loop's switch states and policy/ evaluation.
 """
 
@@ -20,7 +21,7 @@ import numpy as np
 from falldata.contracts.protective import PROTECTIVE_EPISODE_STEPS
 from falldata.damage.metrics import DamageAccumulator, DamageLayout, DamageMetrics
 from falldata.errors import FalldataError
-from falldata.protect.controllers import ProtectiveController
+from falldata.protect.controllers import ProtectiveController, step_commands
 from falldata.sim.pd import NO_GAIN_SCALE, GainScale, actuator_ids, apply_pd_command
 from falldata.sim.robot import SUBSTEPS, RobotModel
 
@@ -78,11 +79,10 @@ def rollout_protective_episodes(
         for t in trials:
             t.controller.reset(t.model, t.data, robot)
         for _ in range(n_steps):
-            for k in running:
-                t = trials[k]
-                command = t.controller.targets_and_gains(t.model, t.data, robot)
-                apply_pd_command(t.model, t.data, ids, t.gain_scale.apply(command))
             step_models, step_datas = [models[k] for k in running], [datas[k] for k in running]
+            commands = step_commands([trials[k].controller for k in running], step_models, step_datas, robot)
+            for k, command in zip(running, commands):
+                apply_pd_command(models[k], datas[k], ids, trials[k].gain_scale.apply(command))
             rows = np.asarray(running)
             for _ in range(SUBSTEPS):
                 for m, d in zip(step_models, step_datas):

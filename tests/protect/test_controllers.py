@@ -423,3 +423,19 @@ def test_trials_in_lockstep_equal_trials_run_alone(g1, g1_policy, falling_states
     for a, b in zip(alone, together):
         for name, value in vars(a).items():
             assert (value == getattr(b, name)) if isinstance(value, dict) else np.array_equal(value, getattr(b, name)), name
+
+
+@pytest.mark.unit
+def test_policy_rows_of_a_batched_call_are_the_rows_run_alone(g1_policy):
+    """step_commands serves many controllers with one ONNX call: each row must be what the
+    policy gives that input alone (else a trial's numbers would depend on its neighbours)."""
+    from policy.config import POLICY_DIR
+
+    protective = OnnxController(POLICY_DIR / "pretrained" / "policy.onnx")
+    rng = np.random.default_rng(0)
+    for act, dim in ((protective.act_batch, PROTECTIVE_OBS_DIM), (g1_policy.act, 100)):
+        for n in (2, 7, 33):
+            inputs = rng.normal(size=(n, dim)).astype(np.float32)
+            together = act(inputs)
+            for i in range(n):
+                assert np.array_equal(act(inputs[i: i + 1])[0], together[i])
