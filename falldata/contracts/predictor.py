@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -30,11 +31,35 @@ EVAL_METRICS_FILE = "eval/metrics.json"
 
 def stream_onnx(session, features: np.ndarray, state_size: int) -> np.ndarray:
     """fall_prob [T] of one episode's features [T, F], streamed step by step from a zero state."""
-    hidden = np.zeros((1, 1, state_size), dtype=np.float32)
-    out = np.empty(len(features), dtype=np.float32)
-    for t, row in enumerate(np.asarray(features, dtype=np.float32)):
-        prob, hidden = session.run(list(OUTPUTS), {"features": row[None], "hidden": hidden})
-        out[t] = prob[0]
+    return stream_onnx_batch(session, [features], state_size)[0]
+
+
+def stream_onnx_batch(session, episodes: Sequence[np.ndarray], state_size: int) -> list[np.ndarray]:
+    """fall_prob [T_i] of each episode's features [T_i, F], all streamed in lockstep from zero
+    states: one ONNX call per step for the episodes still running. ONNX Runtime computes each
+    row as it would alone (tests/protect/test_closed_loop.py), so every episode gets the
+    numbers of its own stream."""
+    if not episodes:
+        return []
+    order = sorted(range(len(episodes)), key=lambda i: -len(episodes[i]))   # running ones: a prefix
+    lengths = np.array([len(episodes[i]) for i in order])
+    n, steps = len(order), int(lengths[0])
+    n_features = np.asarray(episodes[order[0]]).shape[1] if steps else 0
+    features = np.zeros((steps, n, n_features), dtype=np.float32)           # step-major: rows contiguous
+    for row, i in enumerate(order):
+        features[: lengths[row], row] = episodes[i]
+    probs = np.zeros((steps, n), dtype=np.float32)
+    hidden = np.zeros((1, n, state_size), dtype=np.float32)
+    running = n
+    for t in range(steps):
+        while lengths[running - 1] <= t:
+            running -= 1
+        prob, hidden[:, :running] = session.run(list(OUTPUTS), {"features": features[t, :running],
+                                                                "hidden": hidden[:, :running]})
+        probs[t, :running] = prob
+    out: list[np.ndarray] = [np.empty(0)] * n
+    for row, i in enumerate(order):
+        out[i] = probs[: lengths[row], row].copy()
     return out
 
 
@@ -92,6 +117,10 @@ class StreamingPredictor:
     def fall_prob(self, features: np.ndarray) -> np.ndarray:
         """fall_prob [T] of one episode [T, F], streamed step by step from a zero state."""
         return stream_onnx(self.session, features, self.state_size)
+
+    def fall_probs(self, episodes: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """`fall_prob` of many episodes at once (streamed in lockstep: one ONNX call per step)."""
+        return stream_onnx_batch(self.session, episodes, self.state_size)
 
     def default_threshold(self) -> float:
         """The threshold `falldata eval-predictor` chose, else 0.5."""

@@ -170,14 +170,12 @@ def simulate_protected(writer: DatasetWriter, config: GenerateConfig, policy: st
 
 def first_alarms(dataset, predictor: StreamingPredictor, threshold: float) -> dict[int, int | None]:
     """Per episode of the unprotected twin: the first step with fall_prob >= threshold."""
+    valid = [row["episode_index"] for row in dataset.episodes().iter_rows(named=True) if row["valid"]]
+    probs = predictor.fall_probs([predictor.features(dataset.episode_frames(i, predictor.columns)) for i in valid])
     alarms = {}
-    for row in dataset.episodes().iter_rows(named=True):
-        if not row["valid"]:
-            continue
-        frames = dataset.episode_frames(row["episode_index"], predictor.columns)
-        prob = predictor.fall_prob(predictor.features(frames))
+    for i, prob in zip(valid, probs):
         hits = np.flatnonzero(prob >= threshold)
-        alarms[row["episode_index"]] = int(hits[0]) if hits.size else None
+        alarms[i] = int(hits[0]) if hits.size else None
     return alarms
 
 

@@ -51,6 +51,9 @@ STATES_PER_FILE = 4096
 REJECT_PENETRATION = "ground_penetration"
 REJECT_SELF_COLLISION = "self_collision"
 
+#: Falling episodes whose predictor streams run in lockstep (one ONNX call per step for all).
+EPISODES_PER_PREDICTOR_CALL = 64
+
 
 @dataclass(frozen=True)
 class ValidityConfig:
@@ -124,23 +127,32 @@ def stage_two_candidates(dataset, robot: RobotModel, predictor: StreamingPredict
     manifest_joints = list(dataset.manifest["robot"]["joint_names"])
     order = np.array([manifest_joints.index(j) for j in robot.joint_names])
     columns = sorted(set(predictor.columns) | set(CANDIDATE_COLUMNS) | {"timestamp"})
-    for row in falls.iter_rows(named=True):
-        frames = dataset.episode_frames(row["episode_index"], columns)
-        prob = predictor.fall_prob(predictor.features(frames))
-        impact_step = int(np.floor(row["impact_time_s"] / CONTROL_DT_S + 1e-9))
-        steps = [k for k in range(min(impact_step + 1, len(prob))) if prob[k] >= threshold
-                 and frames["timestamp"][k] < row["impact_time_s"]]
-        if max_per_episode and len(steps) > max_per_episode:
-            pick = np.linspace(0, len(steps) - 1, max_per_episode).round().astype(int)
-            steps = [steps[i] for i in pick]
-        for k in steps:
-            yield recorded_candidate(frames, order, default_joint_pos, k, row["factors_json"], {
-                "episode_index": row["episode_index"], "frame_index": k,
-                "time_s": float(frames["timestamp"][k]), "fall_prob": float(prob[k]),
-                "time_to_impact_s": float(row["impact_time_s"] - frames["timestamp"][k]),
-            })
-        if progress is not None:
-            progress()
+    rows = list(falls.iter_rows(named=True))
+    for start in range(0, len(rows), EPISODES_PER_PREDICTOR_CALL):
+        chunk = rows[start: start + EPISODES_PER_PREDICTOR_CALL]
+        chunk_frames = [dataset.episode_frames(row["episode_index"], columns) for row in chunk]
+        probs = predictor.fall_probs([predictor.features(frames) for frames in chunk_frames])
+        for row, frames, prob in zip(chunk, chunk_frames, probs):
+            yield from _unsafe_steps(row, frames, prob, order, threshold, default_joint_pos, max_per_episode)
+            if progress is not None:
+                progress()
+
+
+def _unsafe_steps(row: dict, frames: dict, prob: np.ndarray, order: np.ndarray, threshold: float,
+                  default_joint_pos: np.ndarray, max_per_episode: int):
+    """One falling episode's candidates: its pre-impact steps with fall_prob >= threshold."""
+    impact_step = int(np.floor(row["impact_time_s"] / CONTROL_DT_S + 1e-9))
+    steps = [k for k in range(min(impact_step + 1, len(prob))) if prob[k] >= threshold
+             and frames["timestamp"][k] < row["impact_time_s"]]
+    if max_per_episode and len(steps) > max_per_episode:
+        pick = np.linspace(0, len(steps) - 1, max_per_episode).round().astype(int)
+        steps = [steps[i] for i in pick]
+    for k in steps:
+        yield recorded_candidate(frames, order, default_joint_pos, k, row["factors_json"], {
+            "episode_index": row["episode_index"], "frame_index": k,
+            "time_s": float(frames["timestamp"][k]), "fall_prob": float(prob[k]),
+            "time_to_impact_s": float(row["impact_time_s"] - frames["timestamp"][k]),
+        })
 
 
 def _lowest_clearance_height(model, data, robot: RobotModel) -> float:
