@@ -15,10 +15,12 @@ control step's `physics_state`), one run prints:
     `get_data` (the whole MjData, derived fields included) vs copying the state row alone;
 (e) the workloads, each in one process, as sim steps/s (x4 per control step) with the ratio
     to (b) at nthread 1 and its own unit: the generation pipeline (the run that recorded the
-    states), eval-damage trials (rollout_protective_episodes from T recorded states under
-    damping and the shipped protective policy), the protective-policy env (FallEnv, 64 envs,
-    threads 1 and 2) and, with --predictor, the closed loop (FallSimulator + ProtectionHook
-    under the shipped policy, threshold 0.5), each next to the issue-13 figure it replaces.
+    states), and from T falling states (the falls' last 0.3 s before impact, as Stage II init
+    states): eval-damage trials (rollout_protective_episodes under damping and the shipped
+    protective policy), the protective-policy env (FallEnv, 64 envs, threads 1 and 2) and, with --predictor, the closed loop (FallSimulator + ProtectionHook
+    under the shipped policy, threshold 0.5), each next to the issue-13 figure it replaces;
+(f) T envs stepped in turn on one shared model vs one model copy each: what per-env model
+    copies (factor edits, domain randomisation) cost MuJoCo's step in the caches.
 
 Only the stepping is timed in (a)-(c); state setting is outside the timers. Every batch
 result is checked against (a): qpos, sensordata and cfrc_int identical to the last bit.
@@ -44,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from falldata.contracts.protective import (  # noqa: E402
     PROTECTIVE_ACTION_DIM, PROTECTIVE_EPISODE_STEPS, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY,
 )
-from falldata.contracts.walking import NominalPolicy  # noqa: E402
+from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy  # noqa: E402
 from falldata.protect.closed_loop import Protection  # noqa: E402
 from falldata.protect.controllers import make_controller  # noqa: E402
 from falldata.protect.eval_damage import TRIALS_PER_TASK  # noqa: E402
@@ -74,14 +76,27 @@ def pristine_specs(policy, n_episodes: int) -> list:
     return [s for s in specs if not {d.name for d in s.factors} & set(MODEL_EDITING_FACTORS)]
 
 
-def recorded_steps(robot, policy, specs: list, envs: int) -> tuple[np.ndarray, float]:
-    """([steps, 136] physics states of a real generation run, its seconds; the simulator is
-    built outside the timer, as a worker builds it once)."""
+#: Protective workloads start from the recorded falls' last steps before impact (as Stage II
+#: init states do): the control steps from this long before impact up to it.
+FALLING_WINDOW_S = 0.3
+
+
+def recorded_steps(robot, policy, specs: list, envs: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Physics states of a real generation run ([steps, 136], all valid episodes' steps), the
+    falls' states within FALLING_WINDOW_S before impact, and the run's seconds (the simulator
+    is built outside the timer, as a worker builds it once)."""
     simulator = FallSimulator(robot, policy, GenerateConfig(seed=3), envs)
     began = time.perf_counter()
     results = simulator.run(specs)
     seconds = time.perf_counter() - began
-    return np.concatenate([r.frames["physics_state"] for r in results if r.valid]), seconds
+    falling = []
+    for r in results:
+        if r.valid and r.fell:
+            impact = int(r.impact_time_s / CONTROL_DT_S)
+            falling.append(r.frames["physics_state"][max(0, impact - int(FALLING_WINDOW_S / CONTROL_DT_S)): impact])
+    if not falling:
+        raise SystemExit("no falls among the recorded episodes: give more --episodes")
+    return np.concatenate([r.frames["physics_state"] for r in results if r.valid]), np.concatenate(falling), seconds
 
 
 def as_rows(model, states: np.ndarray) -> np.ndarray:
@@ -161,11 +176,25 @@ def held_pose_rate(robot, states: np.ndarray, n_sim_steps: int) -> float:
     return len(states) * n_sim_steps / seconds
 
 
-def eval_damage_rate(robot, states: np.ndarray, n_trials: int) -> tuple[float, float]:
-    """(trials/s, sim steps/s) of rollout_protective_episodes from `n_trials` recorded states,
-    under damping and the shipped policy, TRIALS_PER_TASK at a time (models and data made
-    outside the timer, as an eval-damage worker reuses them)."""
-    picks = states[np.linspace(0, len(states) - 1, n_trials).astype(int)]
+def round_robin_rate(robot, states: np.ndarray, shared: bool, n_control_steps: int = 40) -> float:
+    """Sim steps/s of mj_step over len(states) envs in turn, 4 substeps each per control step
+    (as the protective env and lockstep trials step), on one shared model or on one model
+    copy per env (what per-env factor edits and domain randomisation need today)."""
+    models = [robot.model] * len(states) if shared else [copy.deepcopy(robot.model) for _ in states]
+    datas = [restore_step(m, s) for m, s in zip(models, states)]
+    began = time.perf_counter()
+    for _ in range(n_control_steps):
+        for m, d in zip(models, datas):
+            for _ in range(SUBSTEPS):
+                mujoco.mj_step(m, d)
+    return len(states) * n_control_steps * SUBSTEPS / (time.perf_counter() - began)
+
+
+def eval_damage_rate(robot, picks: np.ndarray) -> tuple[float, float]:
+    """(trials/s, sim steps/s) of rollout_protective_episodes from the `picks` states, under
+    damping and the shipped policy, TRIALS_PER_TASK at a time (models and data made outside
+    the timer, as an eval-damage worker reuses them)."""
+    n_trials = len(picks)
     seconds, trials, sim_steps = 0.0, 0, 0
     for name in ("damping", SHIPPED_POLICY):
         controllers = [make_controller(name) for _ in range(TRIALS_PER_TASK)]
@@ -183,7 +212,7 @@ def eval_damage_rate(robot, states: np.ndarray, n_trials: int) -> tuple[float, f
 
 
 def env_rate(states: np.ndarray, threads: int, n_steps: int = 80) -> float:
-    """Env steps/s of the protective-policy env (stage 2, 64 envs) from the recorded states."""
+    """Env steps/s of the protective-policy env (stage 2, 64 envs) from the given states."""
     robot = stage_robot(2)
     n = len(states)
     pool = InitPool(states, np.zeros((n, PROTECTIVE_HISTORY, PROTECTIVE_FRAME_DIM)), ["[]"] * n,
@@ -221,7 +250,7 @@ def main(argv=None) -> int:
     robot = build_robot(policy.contract)
     model = robot.model
     specs = pristine_specs(policy, args.episodes)
-    states, generate_s = recorded_steps(robot, policy, specs, args.envs)
+    states, falling, generate_s = recorded_steps(robot, policy, specs, args.envs)
     rows = as_rows(model, states)
     n_steps = (len(rows) // args.envs) * args.envs * SUBSTEPS
     print(f"{len(rows):,} recorded control steps ({n_steps:,} sim steps stepped per measurement), "
@@ -259,20 +288,23 @@ def main(argv=None) -> int:
     print(f"(e) workloads, one process each; (b) at nthread 1 = {limit:,.0f} sim steps/s")
     _row("    generation pipeline", len(states) * SUBSTEPS / generate_s, limit,
          f"{len(specs) / generate_s:.1f} episodes/s", "pipeline/bare ratio, target 0.85")
-    # Protective workloads start from the recorded states but then fall: contact-rich steps
-    # cost MuJoCo more than the walking steps of (b), so each also gets its own bare limit.
-    picks = states[np.linspace(0, len(states) - 1, args.trials).astype(int)]
+    # Protective workloads start from falling states: contact-rich steps cost MuJoCo more
+    # than the mostly walking steps of (b), so they also get their own bare limit.
+    picks = falling[np.linspace(0, len(falling) - 1, args.trials).astype(int)]
     held = held_pose_rate(robot, picks, PROTECTIVE_EPISODE_STEPS * SUBSTEPS)
-    print(f"    bare mj_step of the same {args.trials} states, damping held, {PROTECTIVE_EPISODE_STEPS} steps each: "
+    print(f"    bare mj_step of {args.trials} falling states, damping held, {PROTECTIVE_EPISODE_STEPS} steps each: "
           f"{held:,.0f} sim steps/s = {held / limit:.2f}x of (b)")
-    trials_per_s, trial_steps_per_s = eval_damage_rate(robot, states, args.trials)
+    trials_per_s, trial_steps_per_s = eval_damage_rate(robot, picks)
     _row("    eval-damage", trial_steps_per_s, limit, f"{trials_per_s:.1f} trials/s, "
          f"{trial_steps_per_s / held:.2f}x of bare held", BEFORE["eval-damage"])
     for threads in (1, 2):
-        env_steps_per_s = env_rate(states, threads)
+        env_steps_per_s = env_rate(picks, threads)
         _row(f"    protective env, {threads} thread{'s' if threads > 1 else ''}", env_steps_per_s * SUBSTEPS, limit,
              f"{env_steps_per_s:,.0f} env steps/s, {env_steps_per_s * SUBSTEPS / held:.2f}x of bare held",
              BEFORE["protective env"])
+    shared, own = round_robin_rate(robot, picks, True), round_robin_rate(robot, picks, False)
+    print(f"(f) {args.trials} envs in turn, held ctrl: one shared model {shared:,.0f} sim steps/s, one model copy "
+          f"per env {own:,.0f} ({own / shared:.2f}x; the copies' memory is {robot.model.nbuffer / 1e6:.0f} MB each)")
     if args.predictor:
         episodes_per_s, control_steps = closed_loop_rate(robot, policy, specs, args.predictor, args.envs)
         _row("    closed loop (protected run)", control_steps * SUBSTEPS * episodes_per_s / len(specs), limit,
