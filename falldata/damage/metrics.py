@@ -195,22 +195,45 @@ def contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> ContactSet:
 def contact_forces_batch(model: mujoco.MjModel, datas: Sequence[mujoco.MjData]) -> ContactSet:
     """`contact_forces` of several simulations of one model structure at once (decoded in one
     pass over all their contacts, so the numpy work is per step, not per simulation)."""
+    return decode_contacts(model, [raw_contacts(data) for data in datas])
+
+
+@dataclass(frozen=True, eq=False)
+class RawContacts:
+    """One simulation's contact list at a step, as MuJoCo holds it (all ncon contacts)."""
+
+    geom: np.ndarray           # [c, 2]
+    efc_address: np.ndarray    # [c], -1 for a contact outside the solver
+    dim: np.ndarray            # [c]
+    frame: np.ndarray          # [c, 9]
+    friction: np.ndarray       # [c, 5]
+    efc_force: np.ndarray      # [nefc]
+
+
+def raw_contacts(data: mujoco.MjData, copy: bool = False) -> RawContacts:
+    """`data`'s contacts now (views of MjData, or copies that survive the next step)."""
+    ncon, con = data.ncon, data.contact
+    fields = (con.geom[:ncon], con.efc_address[:ncon], con.dim[:ncon], con.frame[:ncon], con.friction[:ncon],
+              data.efc_force)
+    return RawContacts(*(f.copy() for f in fields)) if copy else RawContacts(*fields)
+
+
+def decode_contacts(model: mujoco.MjModel, raws: Sequence[RawContacts]) -> ContactSet:
+    """The forces of the simulations' contacts (`raws`, row k = simulation k), decoded at once."""
     geoms, adrs, dims, frames, frictions, sims, efcs = [], [], [], [], [], [], []
     offset = 0
-    for row, data in enumerate(datas):
-        ncon = data.ncon
+    for row, raw in enumerate(raws):
+        ncon = len(raw.efc_address)
         if ncon:
-            con = data.contact
-            adr = con.efc_address[:ncon]
+            adr = raw.efc_address
             adrs.append(np.where(adr >= 0, adr + offset, -1))
-            geoms.append(con.geom[:ncon])
-            dims.append(con.dim[:ncon])
-            frames.append(con.frame[:ncon])
-            frictions.append(con.friction[:ncon])
+            geoms.append(raw.geom)
+            dims.append(raw.dim)
+            frames.append(raw.frame)
+            frictions.append(raw.friction)
             sims.append(np.full(ncon, row, dtype=np.int64))
-        efc = data.efc_force
-        efcs.append(efc)
-        offset += len(efc)
+        efcs.append(raw.efc_force)
+        offset += len(raw.efc_force)
     adr = np.concatenate(adrs) if adrs else np.zeros(0, dtype=np.int64)
     active = adr >= 0
     if not active.any():
@@ -368,26 +391,52 @@ def measure_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayou
     return measure_steps([model], [data], layout).row(0)
 
 
+@dataclass(frozen=True, eq=False)
+class CapturedStep:
+    """What the damage metrics (and the policy's impact terms) read of one simulation's sim
+    step, copied out of its MjData so that the simulation can step on before a batch of
+    such captures is measured (`measure_captured`)."""
+
+    contacts: RawContacts
+    joint_torque_nm: np.ndarray        # [J] qfrc_constraint at the layout's dofs
+    joint_limit_torque_nm: np.ndarray  # [J]
+    reaction_force_n: np.ndarray       # [L, 3] force part of cfrc_int per link
+    joint_qpos: np.ndarray             # [J]
+
+
+def capture_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> CapturedStep:
+    """The step mj_step just took, as `measure_captured` needs it (`model`: what it stepped on)."""
+    if not data.flg_rnepost:
+        mujoco.mj_rnePostConstraint(model, data)
+    return CapturedStep(
+        contacts=raw_contacts(data, copy=True),
+        joint_torque_nm=data.qfrc_constraint[layout.dof_adr],
+        joint_limit_torque_nm=joint_limit_torques_nm(model, data, layout),
+        reaction_force_n=data.cfrc_int[layout.link_body_ids, 3:6],
+        joint_qpos=data.qpos[layout.qpos_adr],
+    )
+
+
 def measure_steps(models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData], layout: DamageLayout) -> StepDamage:
     """`measure_step` for n simulations of one model structure (each its own model copy, e.g.
     with factor edits), every field with a leading [n] axis; the same numbers as n calls."""
-    model, n = models[0], len(datas)
-    contacts = contact_forces_batch(model, datas)
+    return measure_captured(models[0], [capture_step(m, d, layout) for m, d in zip(models, datas)], layout)
+
+
+def measure_captured(model: mujoco.MjModel, steps: Sequence[CapturedStep], layout: DamageLayout) -> StepDamage:
+    """The damage quantities of n captured steps (row k = steps[k]), measured in one pass."""
+    n = len(steps)
+    contacts = decode_contacts(model, [s.contacts for s in steps])
     forces = link_ground_forces(contacts, layout, len(layout.link_body_ids), n)
-    for m, d in zip(models, datas):
-        if not d.flg_rnepost:
-            mujoco.mj_rnePostConstraint(m, d)
-    qpos = np.stack([d.qpos for d in datas])
-    cfrc = np.stack([d.cfrc_int for d in datas])
     return StepDamage(
         link_ground_force_n=forces,
         ground_impulse_ns=ground_impulse_ns(forces, model.opt.timestep),
         self_contact_force_n=self_contact_force_n(contacts, model, layout, n),
         illegal_parts=illegal_contact_parts(contacts, model, layout, n),
-        joint_torque_nm=np.stack([d.qfrc_constraint for d in datas])[:, layout.dof_adr],
-        joint_limit_torque_nm=np.stack([joint_limit_torques_nm(m, d, layout) for m, d in zip(models, datas)]),
-        joint_reaction_force_n=_norm3(cfrc[:, layout.link_body_ids, 3:6]),
-        n_limit_violations=_limit_violations(qpos[:, layout.qpos_adr], layout),
+        joint_torque_nm=np.stack([s.joint_torque_nm for s in steps]),
+        joint_limit_torque_nm=np.stack([s.joint_limit_torque_nm for s in steps]),
+        joint_reaction_force_n=_norm3(np.stack([s.reaction_force_n for s in steps])),
+        n_limit_violations=_limit_violations(np.stack([s.joint_qpos for s in steps]), layout),
     )
 
 
@@ -460,7 +509,11 @@ class DamageAccumulator:
 
     def update_batch(self, models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData], rows) -> StepDamage:
         """The step just taken by trials `rows` ([n] indices, in the order of `datas`)."""
-        step = measure_steps(models, datas, self.layout)
+        return self.update_captured(models[0], [capture_step(m, d, self.layout) for m, d in zip(models, datas)], rows)
+
+    def update_captured(self, model: mujoco.MjModel, steps: Sequence[CapturedStep], rows) -> StepDamage:
+        """A sim step of trials `rows`, captured (`capture_step`) in the order of `rows`."""
+        step = measure_captured(model, steps, self.layout)
         rows = np.asarray(rows)
         self._torque[rows] = np.maximum(self._torque[rows], np.abs(step.joint_torque_nm))
         self._limit_torque[rows] = np.maximum(self._limit_torque[rows], np.abs(step.joint_limit_torque_nm))

@@ -2,8 +2,9 @@
 
 40 control steps at 50 Hz (PROTECTIVE_EPISODE_STEPS), each a PD command held for 4 MuJoCo
 substeps of 5 ms; the damage accumulator (falldata.damage.metrics) sees every substep.
-`rollout_protective_episodes` runs many trials in lockstep: each its own model copy and
-data, stepped by mj_step, and the damage of all of them measured by one batched pass per
+`rollout_protective_episodes` runs many trials in lockstep: each its own data, all stepped
+by mj_step on one shared model holding the trial's own edited fields while it steps
+(falldata.sim.shared_model), the damage of all of them measured by one batched pass per
 substep and the controllers of one policy served by one batched call per control step
 (falldata.protect.controllers.step_commands): the per-step work beyond MuJoCo's step is
 shared. `rollout_protective_episode` is a batch of one. Used by eval-damage, the closed
@@ -19,20 +20,23 @@ import mujoco
 import numpy as np
 
 from falldata.contracts.protective import PROTECTIVE_EPISODE_STEPS
-from falldata.damage.metrics import DamageAccumulator, DamageLayout, DamageMetrics
+from falldata.damage.metrics import DamageAccumulator, DamageLayout, DamageMetrics, capture_step
 from falldata.errors import FalldataError
 from falldata.protect.controllers import ProtectiveController, step_commands
 from falldata.sim.pd import NO_GAIN_SCALE, GainScale, actuator_ids, apply_pd_command
+from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from falldata.sim.robot import SUBSTEPS, RobotModel
+from falldata.sim.shared_model import SharedModel
 
 _BADQACC = mujoco.mjtWarning.mjWARN_BADQACC
 
 
 @dataclass
 class ProtectiveTrial:
-    """One trial: the env's own model copy (its PD gains are edited during the episode and
-    restored after it), its data at the switch state, the controller, and the state's dynamics
-    mismatch (falldata.sim.restore.mismatch_gain_scale), which multiplies every command's gains."""
+    """One trial: its model (the state's factor edits; the PD gains the controller sets go to
+    the rollout's stepping model, see rollout_protective_episodes), its data at the switch state,
+    the controller, and the state's dynamics mismatch (falldata.sim.restore.mismatch_gain_scale),
+    which multiplies every command's gains."""
 
     model: mujoco.MjModel
     data: mujoco.MjData
@@ -44,6 +48,21 @@ def _finite(data: mujoco.MjData) -> bool:
     return bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
 
 
+#: Model fields a trial may hold its own values of: the factors' edits and the PD gains.
+TRIAL_MODEL_FIELDS = MUTABLE_MODEL_FIELDS
+_PD_FIELDS = ("actuator_gainprm", "actuator_biasprm")
+
+
+def _same_structure(a: mujoco.MjModel, b: mujoco.MjModel) -> bool:
+    """Whether two models can share one stepping model: same sizes and options (a cheap check
+    of what trials' model copies must share; their edits are in TRIAL_MODEL_FIELDS)."""
+    sizes = ("nq", "nv", "nu", "nbody", "ngeom", "nsensordata", "nmesh", "nhfielddata")
+    options = ("timestep", "gravity", "integrator", "cone", "solver", "iterations", "tolerance",
+               "disableflags", "enableflags", "impratio")
+    return (all(getattr(a, n) == getattr(b, n) for n in sizes)
+            and all(np.array_equal(getattr(a.opt, n), getattr(b.opt, n)) for n in options))
+
+
 def rollout_protective_episodes(
     robot: RobotModel,
     trials: Sequence[ProtectiveTrial],
@@ -53,6 +72,11 @@ def rollout_protective_episodes(
     """Switch each trial to its controller at its current state, run n_steps x 4 substeps in
     lockstep, return each trial's damage (in the order of `trials`).
 
+    All trials step on one model (falldata.sim.shared_model.SharedModel: the first trial's,
+    edited during the rollout and restored after it) holding each trial's own values of
+    TRIAL_MODEL_FIELDS while it steps, so the trials' models must differ in those fields
+    only; a trial's own model is read, not edited. Each trial runs its 4 substeps in a row;
+    their damage is captured after every substep and measured for all trials at once.
     A trial whose simulation diverges (MuJoCo's bad-qacc warning, or a non-finite state,
     which also stops its stepping) comes back with `diverged` set; eval-damage leaves it out
     of the tables and counts it. The trials do not interact: each one's numbers are those it
@@ -64,36 +88,44 @@ def rollout_protective_episodes(
         raise FalldataError(f"a protective episode needs at least one control step, got {n_steps}")
     if not trials:
         return []
-    models = [t.model for t in trials]
+    base = trials[0].model
+    if not all(t.model is base or _same_structure(t.model, base) for t in trials):
+        raise FalldataError("protective trials in one rollout need models of one structure (sizes and options)")
     datas = [t.data for t in trials]
     acc = accumulator if accumulator is not None else DamageAccumulator(
-        DamageLayout.from_robot(robot), models[0], len(trials))
+        DamageLayout.from_robot(robot), base, len(trials))
     if acc.n_trials != len(trials):
         raise FalldataError(f"the damage accumulator holds {acc.n_trials} trials, {len(trials)} were given")
     acc.reset()
-    ids = actuator_ids(robot, models[0])
-    saved = [(m.actuator_gainprm[ids].copy(), m.actuator_biasprm[ids].copy()) for m in models]
+    ids = actuator_ids(robot, base)
+    saved = {f: getattr(base, f).copy() for f in TRIAL_MODEL_FIELDS}
+    shared = SharedModel(base, len(trials), TRIAL_MODEL_FIELDS, copy=False)
+    for k, t in enumerate(trials):
+        shared.load_from(k, t.model)
     warnings_before = [d.warning[_BADQACC].number for d in datas]
     running = list(range(len(trials)))
     try:
         for t in trials:
             t.controller.reset(t.model, t.data, robot)
         for _ in range(n_steps):
-            step_models, step_datas = [models[k] for k in running], [datas[k] for k in running]
-            commands = step_commands([trials[k].controller for k in running], step_models, step_datas, robot)
+            commands = step_commands([trials[k].controller for k in running], [trials[k].model for k in running],
+                                     [datas[k] for k in running], robot)
             for k, command in zip(running, commands):
-                apply_pd_command(models[k], datas[k], ids, trials[k].gain_scale.apply(command))
-            rows = np.asarray(running)
-            for _ in range(SUBSTEPS):
-                for m, d in zip(step_models, step_datas):
-                    mujoco.mj_step(m, d)
-                acc.update_batch(step_models, step_datas, rows)
+                apply_pd_command(shared.view(k, _PD_FIELDS), datas[k], ids, trials[k].gain_scale.apply(command))
+            captured: list[list] = [[] for _ in range(SUBSTEPS)]
+            for k in running:
+                model, data = shared.use(k), datas[k]
+                for substep in captured:
+                    mujoco.mj_step(model, data)
+                    substep.append(capture_step(model, data, acc.layout))
+            for substep in captured:
+                acc.update_captured(base, substep, np.asarray(running))
             running = [k for k in running if _finite(datas[k])]      # diverged: flagged below
             if not running:
                 break
     finally:
-        for m, (gain, bias) in zip(models, saved):
-            m.actuator_gainprm[ids], m.actuator_biasprm[ids] = gain, bias
+        for f, value in saved.items():
+            getattr(base, f)[...] = value
     results = []
     for k, d in enumerate(datas):
         metrics = acc.metrics(k)

@@ -1,0 +1,60 @@
+"""One MjModel that many simulations step on, each with its own values of the edited fields.
+
+Per-env edits (a factor's trip geometry or PD gains, domain randomisation, a controller's
+gains) touch a few small arrays, but a model copy per env is 80 MB, and MuJoCo's step runs
+~30% slower when 64 envs each step their own copy than when they share one
+(bench/engine.py (f), falling states): the caches then hold 64 models' meshes and tables.
+`SharedModel` keeps one model and, per simulation, its own values of the named fields;
+`use(k)` writes simulation k's values in before it steps (skipped when they are already
+there), which gives the numbers a model copy holding those values gives, to the bit
+(tests/sim/test_shared_model.py). The fields are what mujoco.batch's `expand()` would make
+per-simulation; the rest of the model is shared.
+"""
+
+from __future__ import annotations
+
+import copy as _copy
+from types import SimpleNamespace
+from typing import Sequence
+
+import mujoco
+import numpy as np
+
+
+class SharedModel:
+    """`model`, a private copy stepped by `n_sims` simulations; `values[field][k]` is
+    simulation k's value of each per-simulation field (initially the model's own)."""
+
+    def __init__(self, model: mujoco.MjModel, n_sims: int, fields: Sequence[str], copy: bool = True):
+        """`copy=False` steps on `model` itself (its fields are overwritten: the caller restores them)."""
+        self.model = _copy.deepcopy(model) if copy else model
+        self.fields = tuple(fields)
+        self.values = {f: np.repeat(getattr(model, f)[None], n_sims, axis=0) for f in self.fields}
+        self._loaded: int | None = None          # whose values the model holds now (None: unknown)
+
+    @property
+    def n_sims(self) -> int:
+        return len(next(iter(self.values.values()))) if self.values else 0
+
+    def use(self, k: int) -> mujoco.MjModel:
+        """The model, holding simulation k's values of the per-simulation fields."""
+        if self._loaded != k:
+            model = self.model
+            for name, values in self.values.items():
+                getattr(model, name)[...] = values[k]
+            self._loaded = k
+        return self.model
+
+    def load_from(self, k: int, model: mujoco.MjModel) -> None:
+        """Simulation k's values become `model`'s (e.g. an episode's edited model copy)."""
+        for name, values in self.values.items():
+            values[k] = getattr(model, name)
+        if self._loaded == k:
+            self._loaded = None
+
+    def view(self, k: int, names: Sequence[str]) -> SimpleNamespace:
+        """Writable views of simulation k's values of `names`, as model attributes (for
+        functions that edit a model's arrays in place, e.g. falldata.sim.pd.apply_pd_gains)."""
+        if self._loaded == k:
+            self._loaded = None                   # the caller edits k's values: reload before stepping
+        return SimpleNamespace(**{name: self.values[name][k] for name in names})
