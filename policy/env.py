@@ -13,8 +13,9 @@ domain randomisation's scales and, for a state of an episode with dynamics misma
 mismatch's stiffness/damping scales (as falldata.protect.rollout.rollout_protective_episode does).
 Episodes are the paper's fixed 40 control steps from an init state; the episode end is
 terminal (the fall is over: no bootstrap). MuJoCo steps the envs in a loop split over
-`threads` worker threads (mj_step releases the GIL); everything else (targets, the reward
-terms after every substep, regulation terms) runs once per step over all envs as arrays.
+`threads` worker threads (mj_step releases the GIL), each thread's envs on one shared model
+holding the env's own edited fields (falldata.sim.shared_model); everything else (targets,
+the reward terms of every substep, regulation terms) runs once per step over all envs as arrays.
 """
 
 from __future__ import annotations
@@ -32,19 +33,21 @@ from tensordict import TensorDict
 from falldata.contracts.protective import PROTECTIVE_ACTION_DIM, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY
 from falldata.sim.pd import PdCommand, actuator_ids, apply_pd_gains, nominal_gains
 from falldata.protect.controllers import bound_targets, default_joint_pos, joint_velocity_limits
-from falldata.damage.metrics import DamageLayout
+from falldata.damage.metrics import DamageLayout, capture_step
 from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S
 from falldata.sim.restore import apply_model_edits
 from falldata.sim.robot import ROOT_BODY, SUBSTEPS, RobotModel
+from falldata.sim.shared_model import SharedModel
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from policy.config import EnvConfig
 from policy.init_sets import InitPool, pool_from_set, stage_one_pool
 from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, noisy_frame
 from policy.randomization import RANDOMIZED_MODEL_FIELDS, apply_randomization, sample_randomization
 from policy.rewards import (
-    IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_substeps, regulation_penalties, reward_spec,
+    IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_captured_substeps, regulation_penalties,
+    reward_spec,
     weight_vector,
 )
 from policy.scene import stage_robot
@@ -116,6 +119,14 @@ class FallEnv:
         self._finished = {"max_contact_force_n": 0.0, "illegal_contact": 0.0}
         self._pool = ThreadPoolExecutor(config.threads) if config.threads > 1 else None
         self._chunks = np.array_split(np.arange(n), max(1, config.threads))
+        # MuJoCo steps each thread's envs on one model holding the env's own edited fields
+        # (falldata.sim.shared_model): the caches hold one model per thread, not one per env.
+        # `models[k]` stays env k's edited copy, whose fields are loaded at every reset.
+        shared = [SharedModel(robot.model, n, MODEL_FIELDS) for _ in self._chunks]
+        self._shared_of = [None] * n
+        for chunk, model in zip(self._chunks, shared):
+            for k in chunk:
+                self._shared_of[k] = model
         self._parallel(self._reset_env, np.arange(n))
 
     # -- plumbing -------------------------------------------------------------------------------
@@ -152,6 +163,7 @@ class FallEnv:
         scale = self.pool.gain_scale(index)
         apply_pd_gains(model, self.ids, PdCommand(self.default_q, self.kp * r.kp_scale * scale.stiffness,
                                                   self.kd * r.kd_scale * scale.damping))
+        self._shared_of[k].load_from(k, model)
         mujoco.mj_resetData(model, data)
         mujoco.mj_setState(model, data, self.pool.physics_state[index], PHYSICS_STATE_SPEC)
         mujoco.mj_forward(model, data)
@@ -176,8 +188,12 @@ class FallEnv:
         return self.get_observations()
 
     # -- step -----------------------------------------------------------------------------------
-    def _step_physics(self, k: int) -> None:
-        mujoco.mj_step(self.models[k], self.datas[k])
+    def _step_physics(self, k: int, captured: list[list]) -> None:
+        """Env k's 4 substeps on its thread's shared model, each captured for the impact terms."""
+        model, data = self._shared_of[k].use(k), self.datas[k]
+        for substep in captured:
+            mujoco.mj_step(model, data)
+            substep[k] = capture_step(model, data, self.layout)
 
     def _step_all(self, actions: np.ndarray) -> None:
         """One control step of every env: targets, 4 substeps, then penalties and observations.
@@ -193,10 +209,10 @@ class FallEnv:
         for data, target in zip(self.datas, targets):
             data.ctrl[self.ids] = target
         impact = np.zeros((n, N_IMPACT))
-        everyone = np.arange(n)
-        for _ in range(SUBSTEPS):
-            self._parallel(self._step_physics, everyone)
-            sample = measure_substeps(self.models, self.datas, self.spec)
+        captured: list[list] = [[None] * n for _ in range(SUBSTEPS)]
+        self._parallel(lambda k: self._step_physics(k, captured), np.arange(n))
+        for substep in captured:
+            sample = measure_captured_substeps(robot.model, substep, self.spec)
             np.maximum(impact, impact_penalties(sample, self.spec), out=impact)
             # fmax/where: a diverged env's NaN forces do not enter the episode statistics.
             np.fmax(self.episode_peak_force, sample.part_force_n.max(axis=1, initial=0.0), out=self.episode_peak_force)

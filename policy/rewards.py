@@ -13,13 +13,13 @@ control step.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import mujoco
 import numpy as np
 
 from falldata.damage.metrics import (
-    CONTACT_FORCE_EPS_N, DamageLayout, contact_forces_batch, joint_reaction_forces_n,
+    CONTACT_FORCE_EPS_N, CapturedStep, DamageLayout, capture_step, contact_forces_batch, decode_contacts,
 )
 from policy.config import RewardConfig, RewardWeights
 from policy.vulnerability import ContactParts
@@ -72,8 +72,12 @@ def part_contact_forces(model: mujoco.MjModel, data: mujoco.MjData, spec: Reward
 
 def part_contact_forces_batch(model: mujoco.MjModel, datas, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
     """`part_contact_forces` of n envs of one model structure: [n, P] forces and flags."""
-    contacts = contact_forces_batch(model, datas)
-    n, n_parts = len(datas), len(spec.parts.names)
+    return _part_forces(contact_forces_batch(model, datas), model, len(datas), spec)
+
+
+def _part_forces(contacts, model: mujoco.MjModel, n: int, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
+    """[n, P] |net contact force| per part and in-contact flags from n envs' decoded contacts."""
+    n_parts = len(spec.parts.names)
     force = np.zeros((n * n_parts, 3))
     active = np.zeros(n * n_parts, dtype=bool)
     if len(contacts.normal_force_n):
@@ -97,9 +101,14 @@ def measure_substep(model: mujoco.MjModel, data: mujoco.MjData, spec: RewardSpec
 
 def measure_substeps(models, datas, spec: RewardSpec) -> SubstepSample:
     """`measure_substep` of n envs at once (each its own model copy): fields [n, ...]."""
-    force, active = part_contact_forces_batch(models[0], datas, spec)
-    reaction = np.stack([joint_reaction_forces_n(m, d, spec.layout) for m, d in zip(models, datas)])
-    torque = np.stack([d.qfrc_constraint for d in datas])[:, spec.layout.dof_adr]
+    return measure_captured_substeps(models[0], [capture_step(m, d, spec.layout) for m, d in zip(models, datas)], spec)
+
+
+def measure_captured_substeps(model: mujoco.MjModel, steps: Sequence[CapturedStep], spec: RewardSpec) -> SubstepSample:
+    """The impact terms' inputs of n envs' captured sim steps (falldata.damage.metrics.capture_step)."""
+    force, active = _part_forces(decode_contacts(model, [s.contacts for s in steps]), model, len(steps), spec)
+    reaction = np.linalg.norm(np.stack([s.reaction_force_n for s in steps]), axis=-1)
+    torque = np.stack([s.joint_torque_nm for s in steps])
     return SubstepSample(force, active, reaction, torque)
 
 
