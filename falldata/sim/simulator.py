@@ -20,10 +20,10 @@ vectorised over envs and substeps. The per-env methods (`SimEnv.observe`,
 `SimEnv.act_and_step`) run the same batch code on a batch of one, so both paths perform the
 same floating-point operations in the same order (the batched reductions reproduce
 np.linalg.norm's summation order; frames are bit-identical to a per-env loop).
-While an env's model equals the pristine one (no model-editing factor has acted, and
-nobody outside the simulator has touched `env.model`), it is stepped on one pristine model
-shared by the batch: same numbers, but one model's memory in the CPU caches instead of one
-per env.
+Every env keeps its own model copy (factors edit it), but MuJoCo steps all of them on one
+model shared by the batch, holding the env's own values of MUTABLE_MODEL_FIELDS while it
+steps (falldata.sim.shared_model): the same numbers, with one model's memory in the CPU
+caches instead of one per env.
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ from falldata.sim.columns import PHYSICS_STATE_SPEC, Feature, step_buffers
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy, build_observation
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from falldata.sim.robot import SIM_DT_S, SUBSTEPS, RobotModel
+from falldata.sim.shared_model import SharedModel
 
 
 _BADQACC = mujoco.mjtWarning.mjWARN_BADQACC
@@ -160,8 +161,9 @@ class _Batch:
         self.contact_force_adr = [
             _index(np.concatenate([robot.body_contact_adr[:, c], robot.protected_contact_adr[:, c]])) for c in (1, 2, 3)
         ]
-        # Pristine model that envs step on while their own copy equals it (see `SimEnv.start`).
-        self.step_model = copy.deepcopy(model) if n_slots > 1 else None
+        # The one model every slot steps on, holding the slot's own MUTABLE_MODEL_FIELDS
+        # (its episode's factor edits) while it steps: one model in the CPU caches.
+        self.shared = SharedModel(model, n_slots, MUTABLE_MODEL_FIELDS) if n_slots > 1 else None
 
 
 class SimEnv:
@@ -178,8 +180,8 @@ class SimEnv:
         self.config = config
         self.batch, self.slot = batch, slot
         self._model = copy.deepcopy(robot.model)
-        self._model_exposed = False                # `model` was handed out: always step on it
-        self._step_model = self._model
+        self._model_exposed = False                # `model` was handed out: reload its fields every step
+        self._fields_stale = True                  # the shared model's values for this slot lag `_model`
         self.data = mujoco.MjData(self._model)
         self.pristine = {name: getattr(robot.model, name).copy() for name in MUTABLE_MODEL_FIELDS}
         self.buffers = {name: buf[slot] for name, buf in batch.buffers.items()}
@@ -208,26 +210,31 @@ class SimEnv:
         what they change in `on_onset` is seen by comparing MUTABLE_MODEL_FIELDS with the pristine
         values, so factors must change nothing else: those fields are all that `start` restores.)"""
         self._model_exposed = True
-        self._step_model = self._model
         return self._model
 
     @model.setter
     def model(self, value: mujoco.MjModel) -> None:
-        self._model = self._step_model = value
+        self._model = value
         self._model_exposed = True
 
-    def _model_is_pristine(self) -> bool:
-        return all(np.array_equal(getattr(self._model, name), value) for name, value in self.pristine.items())
+    def _stepping_model(self) -> mujoco.MjModel:
+        """The model MuJoCo steps this env on: the batch's shared one with this env's fields."""
+        shared = self.batch.shared
+        if shared is None:
+            return self._model
+        if self._fields_stale or self._model_exposed:
+            shared.load_from(self.slot, self._model)
+            self._fields_stale = False
+        return shared.use(self.slot)
 
     # -- episode lifecycle -------------------------------------------------------------
     def start(self, spec: EpisodeSpec, default_joint_pos: np.ndarray) -> None:
         model = self._model
         for name, value in self.pristine.items():
             getattr(model, name)[:] = value
-        # Factors change only MUTABLE_MODEL_FIELDS (restored above), so the model now equals
-        # the batch's pristine one: step on that until a factor edits this copy.
-        shared = self.batch.step_model
-        self._step_model = shared if shared is not None and not self._model_exposed else model
+        # Factors change only MUTABLE_MODEL_FIELDS (restored above): the batch's shared model
+        # holding this copy's values of them steps exactly as the copy would.
+        self._fields_stale = True
         self.spec = spec
         _, self.rng = episode_rngs(spec.seed, spec.episode_index)
         reset_pose(self.robot, model, self.data, default_joint_pos,
@@ -285,7 +292,7 @@ class SimEnv:
             if t >= end_s - 1e-9:
                 factor.on_end(self.ctx, draw.params)
                 self._ending.remove((end_s, factor, draw))
-                changed = True
+                changed = self._fields_stale = True          # e.g. the slip's friction is restored
         if not self._watch_contact:
             if changed:
                 mujoco.mj_forward(self._model, self.data)
@@ -310,8 +317,7 @@ class SimEnv:
                     self._ending.append((t + duration_s, factor, draw))
                 changed = True
         if changed:
-            if self._step_model is not self._model and not self._model_is_pristine():
-                self._step_model = self._model          # a factor edited the model (geometry, dynamics)
+            self._fields_stale = True                   # a factor may have edited the model
             # A kick or new geometry changes the state: recompute derived quantities and sensors.
             mujoco.mj_forward(self._model, self.data)
 
@@ -328,7 +334,7 @@ class SimEnv:
     def _queue_and_step(self, target: np.ndarray) -> None:
         """Queue `target` behind the active latency, then run the substeps, keeping sensors."""
         latency = max((f.action_latency_s(dr.params) for f, dr in self._delaying), default=0.0)
-        pending, d, m = self.pending, self.data, self._step_model
+        pending, d, m = self.pending, self.data, self._stepping_model()
         sim_step = self.sim_step
         pending.append((sim_step + int(round(latency / SIM_DT_S)), target))
         sensordata, cfrc_int, ctrl, found = self._sensordata, self._cfrc_int, self._ctrl, self.nonfoot_found_adr

@@ -72,3 +72,51 @@ def test_edits_through_a_view_reach_the_next_step():
     assert shared.use(0).actuator_gainprm[0, 0] == 20.0       # simulation 0 keeps its own
     no_copy = SharedModel(base, 2, FIELDS, copy=False)
     assert no_copy.model is base and shared.model is not base
+
+
+def test_simulator_steps_every_env_on_a_model_equal_to_its_own_copy(monkeypatch):
+    """The simulator steps all envs on the batch's shared model: at every step it must hold the
+    env's own copy's values in every model field (trip geometry, dynamics mismatch, a slip
+    window's friction and its end), or the data would differ from stepping the copy."""
+    from falldata.contracts.walking import NominalPolicy
+    from falldata.sim import simulator as S
+    from falldata.sim.config import GenerateConfig
+    from falldata.sim.episode import sample_episode
+    from falldata.sim.factors.cooccurrence import load_table
+    from falldata.sim.robot import build_robot
+
+    policy = NominalPolicy()
+    robot = build_robot(policy.contract)
+    config = GenerateConfig(seed=7)
+    table = load_table()
+    wanted = {"foot_trip": 2, "dynamics_mismatch": 2, "foot_slip": 2}
+    specs = []
+    for i in range(400):
+        spec = sample_episode(config, table, policy.contract.command_ranges, i)
+        names = {d.name for d in spec.factors} & set(wanted)
+        if any(wanted[n] > 0 for n in names):
+            specs.append(spec)
+            for n in names:
+                wanted[n] -= 1
+        if not any(wanted.values()):
+            break
+    assert not any(wanted.values())
+    # Episode 74 of this config: its slip window ends while a contact's confirmation window is
+    # open (the path on which a missed reload once left the shared model with the low friction).
+    specs.append(sample_episode(config, table, policy.contract.command_ranges, 74))
+    fields = [n for n in dir(robot.model) if not n.startswith("_") and isinstance(getattr(robot.model, n), np.ndarray)]
+    stepping = S.SimEnv._stepping_model
+    mismatches, checked = [], [0]
+
+    def checking(env):
+        model = stepping(env)
+        checked[0] += 1
+        mismatches.extend((env.spec.episode_index, n) for n in fields
+                          if not np.array_equal(getattr(model, n), getattr(env._model, n)))
+        return model
+
+    monkeypatch.setattr(S.SimEnv, "_stepping_model", checking)
+    results = S.FallSimulator(robot, policy, config, 3).run(specs)
+    assert checked[0] > 500 and not mismatches, mismatches[:5]
+    slips = [r for r in results if "foot_slip" in r.realized]
+    assert slips                                              # a slip window opened (and its end was checked)
