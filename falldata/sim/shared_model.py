@@ -1,8 +1,8 @@
 """One MjModel that many simulations step on, each with its own values of the edited fields.
 
 Per-env edits (a factor's trip geometry or PD gains, domain randomisation, a controller's
-gains) touch a few small arrays, but a model copy per env is 80 MB, and MuJoCo's step runs
-~30% slower when 64 envs each step their own copy than when they share one
+gains) touch a few small arrays, but a model copy per env is 80 MB, and MuJoCo's step runs at
+0.56-0.72x of its speed when 64 envs each step their own copy instead of sharing one
 (bench/engine.py (f), falling states): the caches then hold 64 models' meshes and tables.
 `SharedModel` keeps one model and, per simulation, its own values of the named fields;
 `use(k)` writes simulation k's values in before it steps (skipped when they are already
