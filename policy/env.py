@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
@@ -71,6 +72,23 @@ def action_bounds(robot: RobotModel, default_q: np.ndarray, action_scale: float)
     return low, high
 
 
+class EnvModels(Sequence):
+    """`models[k]`: the model env k steps on, holding env k's edited fields (domain
+    randomisation, the init state's factor edits, PD gains). Envs of one thread share one
+    model object, so read an item's fields before taking the next item."""
+
+    def __init__(self, shared_of: list[SharedModel]):
+        self._shared_of = shared_of
+
+    def __len__(self) -> int:
+        return len(self._shared_of)
+
+    def __getitem__(self, k: int) -> mujoco.MjModel:
+        if not 0 <= k < len(self._shared_of):
+            raise IndexError(k)
+        return self._shared_of[k].use(k)
+
+
 class FallEnv:
     """rsl_rl.env.VecEnv protocol (duck-typed: num_envs, num_actions, max_episode_length,
     episode_length_buf, device, cfg, get_observations, step)."""
@@ -102,8 +120,8 @@ class FallEnv:
         self.weights = weight_vector(config.reward.weights)
         self.high_parts = self.parts.weight >= self.parts.weight.max()
         self._pristine = {f: getattr(robot.model, f).copy() for f in MODEL_FIELDS}
-        self.models = [copy.deepcopy(robot.model) for _ in range(n)]
-        self.datas = [mujoco.MjData(m) for m in self.models]
+        self._scratch = copy.deepcopy(robot.model)          # where a reset builds an env's edits
+        self.datas = [mujoco.MjData(robot.model) for _ in range(n)]
         self.rngs = [np.random.default_rng(np.random.SeedSequence([config.seed, k])) for k in range(n)]
         self.randomizations = [None] * n
         self.init_index = np.zeros(n, dtype=np.int64)
@@ -119,15 +137,16 @@ class FallEnv:
         self._finished = {"max_contact_force_n": 0.0, "illegal_contact": 0.0}
         self._pool = ThreadPoolExecutor(config.threads) if config.threads > 1 else None
         self._chunks = np.array_split(np.arange(n), max(1, config.threads))
-        # MuJoCo steps each thread's envs on one model holding the env's own edited fields
-        # (falldata.sim.shared_model): the caches hold one model per thread, not one per env.
-        # `models[k]` stays env k's edited copy, whose fields are loaded at every reset.
+        # MuJoCo steps each thread's envs on one model holding the env's own values of
+        # MODEL_FIELDS (falldata.sim.shared_model): one model per thread in the caches and in
+        # memory, not one 80 MB copy per env. Resets build an env's edits on a scratch copy.
         shared = [SharedModel(robot.model, n, MODEL_FIELDS) for _ in self._chunks]
         self._shared_of = [None] * n
         for chunk, model in zip(self._chunks, shared):
             for k in chunk:
                 self._shared_of[k] = model
-        self._parallel(self._reset_env, np.arange(n))
+        self.models = EnvModels(self._shared_of)
+        self.reset_envs(np.arange(n))
 
     # -- plumbing -------------------------------------------------------------------------------
     def _parallel(self, fn, envs) -> None:
@@ -145,8 +164,13 @@ class FallEnv:
             self._pool.shutdown()
 
     # -- reset ----------------------------------------------------------------------------------
+    def reset_envs(self, envs) -> None:
+        """Start new episodes in `envs` (one after another: they share the scratch model)."""
+        for k in envs:
+            self._reset_env(int(k))
+
     def _reset_env(self, k: int, index: int | None = None) -> None:
-        rng, model, data = self.rngs[k], self.models[k], self.datas[k]
+        rng, model, data = self.rngs[k], self._scratch, self.datas[k]
         index = int(rng.integers(len(self.pool))) if index is None else index
         self.init_index[k] = index
         for f, value in self._pristine.items():
@@ -163,7 +187,7 @@ class FallEnv:
         scale = self.pool.gain_scale(index)
         apply_pd_gains(model, self.ids, PdCommand(self.default_q, self.kp * r.kp_scale * scale.stiffness,
                                                   self.kd * r.kd_scale * scale.damping))
-        self._shared_of[k].load_from(k, model)
+        self._shared_of[k].load_from(k, model)           # env k steps with these values from now on
         mujoco.mj_resetData(model, data)
         mujoco.mj_setState(model, data, self.pool.physics_state[index], PHYSICS_STATE_SPEC)
         mujoco.mj_forward(model, data)
@@ -184,7 +208,7 @@ class FallEnv:
         self.episode_length_buf[k] = 0
 
     def reset(self) -> TensorDict:
-        self._parallel(self._reset_env, np.arange(self.num_envs))
+        self.reset_envs(np.arange(self.num_envs))
         return self.get_observations()
 
     # -- step -----------------------------------------------------------------------------------
@@ -258,7 +282,7 @@ class FallEnv:
         if len(finished):
             self._finished = {"max_contact_force_n": float(self.episode_peak_force[finished].mean()),
                               "illegal_contact": float(self.episode_illegal[finished].mean())}
-            self._parallel(self._reset_env, finished)
+            self.reset_envs(finished)
         log.update({f"/episode/{key}": value for key, value in self._finished.items()})
         extras = {"log": log}
         return (self.get_observations(), torch.as_tensor(rewards, dtype=torch.float32),
