@@ -1,6 +1,8 @@
 """FallEnv: N MuJoCo protective episodes stepped in lockstep, as an rsl_rl VecEnv.
 
-One MjModel copy per env (domain randomisation edits it). A control step is 50 Hz: the
+Each env has its own values of the model fields that domain randomisation, the init state's
+factor edits and the PD gains change, held by its thread's one shared model
+(falldata.sim.shared_model; no 80 MB copy per env). A control step is 50 Hz: the
 action (29) becomes joint position targets target = q_default + action_scale * a with a
 bounded so that every target lies inside the joint's position range (the same bound is
 inside the exported ONNX graph, see policy/export.py), and the target then bounded by the
