@@ -5,7 +5,7 @@ episode (40 control steps at 50 Hz, PD at 200 Hz); the metrics are falldata.dama
 state of an episode with dynamics mismatch keeps it: the controller's gains are multiplied
 by the state's stiffness/damping scales (falldata.protect.init_states.state_gain_scales).
 Trials run in worker processes (each builds the robot once), TRIALS_PER_TASK at a time in
-lockstep on model copies and data the worker reuses (falldata.protect.rollout); results are the paper's
+lockstep on one model with each trial's own edited fields (falldata.protect.rollout); results are the paper's
 table, one row per controller, as Markdown and JSON, every trial in `trials.parquet`, and,
 with two or more controllers, each one's paired difference to the first (same states,
 95% bootstrap interval).
@@ -25,7 +25,7 @@ import numpy as np
 import pyarrow as pa
 
 from falldata.protect.controllers import check_controller_name, make_controller
-from falldata.protect.rollout import ProtectiveTrial, rollout_protective_episodes
+from falldata.protect.rollout import TRIAL_MODEL_FIELDS, ProtectiveTrial, rollout_protective_episodes
 from falldata.damage.tables import TABLE_COLUMNS, format_paired_table, format_table, paired_difference, summarise
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
 from falldata.errors import FalldataError
@@ -46,16 +46,18 @@ _WORKER: dict = {}
 def _init_worker(policy_name: str, robot_xml: str | None) -> None:
     policy = NominalPolicy(policy_name)
     robot = build_robot(policy.contract, robot_xml)
-    _WORKER.update(policy=policy, robot=robot, slots=[], controllers={})
+    # `base`: the one model a task's trials step on (rollout_protective_episodes); `scratch`:
+    # where each trial's factor edits are built; one MjData per slot.
+    _WORKER.update(policy=policy, robot=robot, base=copy.deepcopy(robot.model), scratch=copy.deepcopy(robot.model),
+                   datas=[], controllers={})
 
 
-def _slot(k: int) -> tuple:
-    """Worker slot k's (model copy, data), made once and reused by every task."""
-    slots, robot = _WORKER["slots"], _WORKER["robot"]
-    while len(slots) <= k:
-        model = copy.deepcopy(robot.model)
-        slots.append((model, mujoco.MjData(model)))
-    return slots[k]
+def _data(k: int) -> mujoco.MjData:
+    """Worker slot k's MjData, made once and reused by every task."""
+    datas = _WORKER["datas"]
+    while len(datas) <= k:
+        datas.append(mujoco.MjData(_WORKER["robot"].model))
+    return datas[k]
 
 
 def _controller(name: str, k: int, nominal_input: np.ndarray | None):
@@ -72,15 +74,16 @@ def _controller(name: str, k: int, nominal_input: np.ndarray | None):
 
 def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
     """One task: the rows' trials in lockstep on the worker's slots."""
-    robot = _WORKER["robot"]
+    robot, base, scratch = _WORKER["robot"], _WORKER["base"], _WORKER["scratch"]
     trials = []
     for k, row in enumerate(rows):
-        model, data = _slot(k)
-        reset_model(robot, model)
-        apply_model_edits(robot, model, row["factors_json"], row["time_s"])
-        restore_step(model, row["physics_state"], data)
+        reset_model(robot, scratch)
+        apply_model_edits(robot, scratch, row["factors_json"], row["time_s"])
+        data = restore_step(scratch, row["physics_state"], _data(k))
+        fields = {name: getattr(scratch, name).copy() for name in TRIAL_MODEL_FIELDS}
         nominal_input = row["nominal_policy_input"][None] if row["has_nominal_input"] else None
-        trials.append(ProtectiveTrial(model, data, _controller(controller_name, k, nominal_input), row["gain_scale"]))
+        trials.append(ProtectiveTrial(base, data, _controller(controller_name, k, nominal_input), row["gain_scale"],
+                                      fields))
     metrics = rollout_protective_episodes(robot, trials)
     return [{key: v for key, v in asdict(m).items() if np.isscalar(v)} for m in metrics]
 

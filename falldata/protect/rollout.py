@@ -42,6 +42,9 @@ class ProtectiveTrial:
     data: mujoco.MjData
     controller: ProtectiveController
     gain_scale: GainScale = NO_GAIN_SCALE
+    #: The trial's own values of TRIAL_MODEL_FIELDS when `model` does not hold them (trials
+    #: that share one model object); None: read from `model`.
+    fields: dict[str, np.ndarray] | None = None
 
 
 def _finite(data: mujoco.MjData) -> bool:
@@ -101,7 +104,11 @@ def rollout_protective_episodes(
     saved = {f: getattr(base, f).copy() for f in TRIAL_MODEL_FIELDS}
     shared = SharedModel(base, len(trials), TRIAL_MODEL_FIELDS, copy=False)
     for k, t in enumerate(trials):
-        shared.load_from(k, t.model)
+        if t.fields is None:
+            shared.load_from(k, t.model)
+        else:
+            for name, values in shared.values.items():
+                values[k] = t.fields[name]
     warnings_before = [d.warning[_BADQACC].number for d in datas]
     running = list(range(len(trials)))
     try:
