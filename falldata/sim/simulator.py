@@ -182,6 +182,7 @@ class SimEnv:
         self._model = copy.deepcopy(robot.model)
         self._model_exposed = False                # `model` was handed out: reload its fields every step
         self._fields_stale = True                  # the shared model's values for this slot lag `_model`
+        self._model_replaced = False               # `model` was set from outside: step on it directly
         self.data = mujoco.MjData(self._model)
         self.pristine = {name: getattr(robot.model, name).copy() for name in MUTABLE_MODEL_FIELDS}
         self.buffers = {name: buf[slot] for name, buf in batch.buffers.items()}
@@ -214,13 +215,14 @@ class SimEnv:
 
     @model.setter
     def model(self, value: mujoco.MjModel) -> None:
+        # A replaced model may differ beyond MUTABLE_MODEL_FIELDS: this env steps on it itself.
         self._model = value
-        self._model_exposed = True
+        self._model_exposed = self._model_replaced = True
 
     def _stepping_model(self) -> mujoco.MjModel:
         """The model MuJoCo steps this env on: the batch's shared one with this env's fields."""
         shared = self.batch.shared
-        if shared is None:
+        if shared is None or self._model_replaced:
             return self._model
         if self._fields_stale or self._model_exposed:
             shared.load_from(self.slot, self._model)
