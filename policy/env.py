@@ -225,7 +225,7 @@ class FallEnv:
         """One control step of every env: targets, 4 substeps, then penalties and observations.
 
         MuJoCo steps each env (split over the worker threads); the impact terms of all envs
-        are measured together after each substep (policy.rewards.measure_substeps), and the
+        are measured together after each substep (policy.rewards.measure_captured_substeps), and the
         regulation terms once per step, as arrays over envs.
         """
         robot, n = self.robot, self.num_envs

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from falldata.damage.metrics import (
-    CONTACT_FORCE_EPS_N, CapturedStep, DamageLayout, capture_step, contact_forces_batch, decode_contacts,
+    CONTACT_FORCE_EPS_N, CapturedStep, DamageLayout, capture_step, decode_contacts,
 )
 from policy.config import RewardConfig, RewardWeights
 from policy.vulnerability import ContactParts
@@ -52,7 +52,7 @@ def reward_spec(layout: DamageLayout, parts: ContactParts, config: RewardConfig)
 # -- what a sim step gives ---------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class SubstepSample:
-    """One sim step of one env ([P], [L], [J]) or of n envs ([n, P], ... from measure_substeps)."""
+    """One sim step of one env ([P], [L], [J]) or of n envs ([n, P], ... from measure_captured_substeps)."""
 
     part_force_n: np.ndarray        # [P] |net contact force| per part (ground + non-adjacent links)
     part_active: np.ndarray         # [P] bool, in contact
@@ -60,23 +60,10 @@ class SubstepSample:
     joint_torque_nm: np.ndarray     # [J] constraint load torque
 
 
-def part_contact_forces(model: mujoco.MjModel, data: mujoco.MjData, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
-    """[P] |vector sum of contact forces| per part and [P] in-contact flags.
-
-    Counts ground contacts and contacts between non-adjacent robot links (each side gets
-    its force); contacts between adjacent links are filtered as in falldata.damage.metrics.
-    """
-    force, active = part_contact_forces_batch(model, [data], spec)
-    return force[0], active[0]
-
-
-def part_contact_forces_batch(model: mujoco.MjModel, datas, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
-    """`part_contact_forces` of n envs of one model structure: [n, P] forces and flags."""
-    return _part_forces(contact_forces_batch(model, datas), model, len(datas), spec)
-
-
 def _part_forces(contacts, model: mujoco.MjModel, n: int, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
-    """[n, P] |net contact force| per part and in-contact flags from n envs' decoded contacts."""
+    """[n, P] |vector sum of contact forces| per part and in-contact flags, from n envs' decoded
+    contacts. Counts ground contacts and contacts between non-adjacent robot links (each side
+    gets its force); contacts between adjacent links are filtered as in falldata.damage.metrics."""
     n_parts = len(spec.parts.names)
     force = np.zeros((n * n_parts, 3))
     active = np.zeros(n * n_parts, dtype=bool)
@@ -95,21 +82,15 @@ def _part_forces(contacts, model: mujoco.MjModel, n: int, spec: RewardSpec) -> t
 
 def measure_substep(model: mujoco.MjModel, data: mujoco.MjData, spec: RewardSpec) -> SubstepSample:
     """The impact terms' inputs after one env's mj_step."""
-    s = measure_substeps([model], [data], spec)
+    s = measure_captured_substeps(model, [capture_step(model, data, spec.layout)], spec)
     return SubstepSample(s.part_force_n[0], s.part_active[0], s.joint_reaction_n[0], s.joint_torque_nm[0])
-
-
-def measure_substeps(models, datas, spec: RewardSpec) -> SubstepSample:
-    """`measure_substep` of n envs at once (each its own model copy): fields [n, ...]."""
-    return measure_captured_substeps(models[0], [capture_step(m, d, spec.layout) for m, d in zip(models, datas)], spec)
 
 
 def measure_captured_substeps(model: mujoco.MjModel, steps: Sequence[CapturedStep], spec: RewardSpec) -> SubstepSample:
     """The impact terms' inputs of n envs' captured sim steps (falldata.damage.metrics.capture_step)."""
     force, active = _part_forces(decode_contacts(model, [s.contacts for s in steps]), model, len(steps), spec)
-    reaction = np.linalg.norm(np.stack([s.reaction_force_n for s in steps]), axis=-1)
-    torque = np.stack([s.joint_torque_nm for s in steps])
-    return SubstepSample(force, active, reaction, torque)
+    return SubstepSample(force, active, np.stack([s.joint_reaction_force_n for s in steps]),
+                         np.stack([s.joint_torque_nm for s in steps]))
 
 
 # -- impact terms (per sim step): each a penalty per env, [...] over the sample's leading axes ------

@@ -175,11 +175,7 @@ class ContactSet:
     geom: np.ndarray          # [k, 2]
     force_world_n: np.ndarray  # [k, 3] force exerted on geom2 (geom1 gets the opposite)
     normal_force_n: np.ndarray  # [k]
-    sim: np.ndarray = None     # [k] int, row of the contact's simulation
-
-    def __post_init__(self):
-        if self.sim is None:
-            object.__setattr__(self, "sim", np.zeros(len(self.geom), dtype=np.int64))
+    sim: np.ndarray            # [k] int, row of the contact's simulation
 
 
 def contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> ContactSet:
@@ -189,13 +185,7 @@ def contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> ContactSet:
     pyramidal cones store edge forces f_j, with normal = sum f_j and tangent i =
     (f_2i - f_2i+1) * mu_i (MuJoCo's mju_decodePyramid).
     """
-    return contact_forces_batch(model, [data])
-
-
-def contact_forces_batch(model: mujoco.MjModel, datas: Sequence[mujoco.MjData]) -> ContactSet:
-    """`contact_forces` of several simulations of one model structure at once (decoded in one
-    pass over all their contacts, so the numpy work is per step, not per simulation)."""
-    return decode_contacts(model, [raw_contacts(data) for data in datas])
+    return decode_contacts(model, [raw_contacts(data)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,7 +209,8 @@ def raw_contacts(data: mujoco.MjData, copy: bool = False) -> RawContacts:
 
 
 def decode_contacts(model: mujoco.MjModel, raws: Sequence[RawContacts]) -> ContactSet:
-    """The forces of the simulations' contacts (`raws`, row k = simulation k), decoded at once."""
+    """The forces of the simulations' contacts (`raws`, row k = simulation k), decoded in one
+    pass over all of them, so that the numpy work is per step, not per simulation."""
     geoms, adrs, dims, frames, frictions, sims, efcs = [], [], [], [], [], [], []
     offset = 0
     for row, raw in enumerate(raws):
@@ -349,13 +340,9 @@ def joint_reaction_forces_n(model: mujoco.MjModel, data: mujoco.MjData, layout: 
     return _norm3(data.cfrc_int[layout.link_body_ids, 3:6])
 
 
-def joint_limit_violations(data: mujoco.MjData, layout: DamageLayout) -> int:
-    """Number of limited joints beyond their position range (by more than the tolerance)."""
-    return int(_limit_violations(data.qpos[layout.qpos_adr], layout))
-
-
-def _limit_violations(q: np.ndarray, layout: DamageLayout) -> np.ndarray:
-    """[...] number of limited joints beyond their range, from joint positions [..., J]."""
+def joint_limit_violations(q: np.ndarray, layout: DamageLayout) -> np.ndarray:
+    """[...] number of limited joints beyond their position range (by more than the tolerance),
+    from the layout's joint positions q [..., J]."""
     low = q < layout.joint_range[:, 0] - layout.limit_tolerance
     high = q > layout.joint_range[:, 1] + layout.limit_tolerance
     return ((low | high) & layout.joint_limited).sum(axis=-1)
@@ -365,7 +352,7 @@ def _limit_violations(q: np.ndarray, layout: DamageLayout) -> np.ndarray:
 class StepDamage:
     """Everything the metrics need from one sim step (also the raw material of a reward).
 
-    From `measure_steps` every field has a leading [n] axis, one row per simulation.
+    From `measure_captured` every field has a leading [n] axis, one row per simulation.
     """
 
     link_ground_force_n: np.ndarray     # [L, 3] world frame
@@ -388,7 +375,7 @@ class StepDamage:
 
 def measure_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> StepDamage:
     """The damage quantities of the step mj_step just took (forces are the step's own)."""
-    return measure_steps([model], [data], layout).row(0)
+    return measure_captured(model, [capture_step(model, data, layout)], layout).row(0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -398,33 +385,26 @@ class CapturedStep:
     such captures is measured (`measure_captured`)."""
 
     contacts: RawContacts
-    joint_torque_nm: np.ndarray        # [J] qfrc_constraint at the layout's dofs
-    joint_limit_torque_nm: np.ndarray  # [J]
-    reaction_force_n: np.ndarray       # [L, 3] force part of cfrc_int per link
-    joint_qpos: np.ndarray             # [J]
+    joint_torque_nm: np.ndarray        # [J] signed constraint load torque
+    joint_limit_torque_nm: np.ndarray  # [J] signed
+    joint_reaction_force_n: np.ndarray  # [L]
+    joint_qpos: np.ndarray             # [J] (limit violations are counted for all at once)
 
 
 def capture_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> CapturedStep:
     """The step mj_step just took, as `measure_captured` needs it (`model`: what it stepped on)."""
-    if not data.flg_rnepost:
-        mujoco.mj_rnePostConstraint(model, data)
     return CapturedStep(
         contacts=raw_contacts(data, copy=True),
-        joint_torque_nm=data.qfrc_constraint[layout.dof_adr],
+        joint_torque_nm=joint_load_torques_nm(data, layout),
         joint_limit_torque_nm=joint_limit_torques_nm(model, data, layout),
-        reaction_force_n=data.cfrc_int[layout.link_body_ids, 3:6],
+        joint_reaction_force_n=joint_reaction_forces_n(model, data, layout),
         joint_qpos=data.qpos[layout.qpos_adr],
     )
 
 
-def measure_steps(models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData], layout: DamageLayout) -> StepDamage:
-    """`measure_step` for n simulations of one model structure (each its own model copy, e.g.
-    with factor edits), every field with a leading [n] axis; the same numbers as n calls."""
-    return measure_captured(models[0], [capture_step(m, d, layout) for m, d in zip(models, datas)], layout)
-
-
 def measure_captured(model: mujoco.MjModel, steps: Sequence[CapturedStep], layout: DamageLayout) -> StepDamage:
-    """The damage quantities of n captured steps (row k = steps[k]), measured in one pass."""
+    """The damage quantities of n captured steps (row k = steps[k]), measured in one pass; the
+    same numbers as `measure_step` of each."""
     n = len(steps)
     contacts = decode_contacts(model, [s.contacts for s in steps])
     forces = link_ground_forces(contacts, layout, len(layout.link_body_ids), n)
@@ -435,8 +415,8 @@ def measure_captured(model: mujoco.MjModel, steps: Sequence[CapturedStep], layou
         illegal_parts=illegal_contact_parts(contacts, model, layout, n),
         joint_torque_nm=np.stack([s.joint_torque_nm for s in steps]),
         joint_limit_torque_nm=np.stack([s.joint_limit_torque_nm for s in steps]),
-        joint_reaction_force_n=_norm3(np.stack([s.reaction_force_n for s in steps])),
-        n_limit_violations=_limit_violations(np.stack([s.joint_qpos for s in steps]), layout),
+        joint_reaction_force_n=np.stack([s.joint_reaction_force_n for s in steps]),
+        n_limit_violations=joint_limit_violations(np.stack([s.joint_qpos for s in steps]), layout),
     )
 
 
@@ -471,8 +451,9 @@ class DamageAccumulator:
     """Running peaks of `n_trials` trials (default one) stepped in lockstep.
 
     One trial: call `update(data)` after every mj_step, then `metrics()`. Several:
-    `update_batch(models, datas, rows)` after every substep of the trials in `rows` (their
-    model copies and data), then `metrics(k)` per trial. Both run the same batched code.
+    `update_batch(models, datas, rows)` after every substep of the trials in `rows` (the
+    models they stepped on and their data), or `update_captured` with their `capture_step`s,
+    then `metrics(k)` per trial. All run the same batched code.
     """
 
     def __init__(self, layout: DamageLayout, model: mujoco.MjModel, n_trials: int = 1):
