@@ -5,8 +5,9 @@ is detected, with the joint PD evaluated by MuJoCo at 200 Hz (4 substeps of 5 ms
 controller has one interface: `reset(model, data, robot)` at the switch, then
 `targets_and_gains(model, data, robot) -> PdCommand` once per control step. The PD is the
 robot's torque actuator (tau = kp*target - kp*q - kd*dq, clipped to actuatorfrcrange), so a
-controller changes gains by editing the env's model copy (actuator_gainprm/biasprm, see
-falldata.sim.pd), which falldata.protect.rollout.rollout_protective_episode does and undoes.
+command's gains are set in the model the env steps on (actuator_gainprm/biasprm, see
+falldata.sim.pd): falldata.protect.rollout writes them into the trial's own values of its
+shared stepping model, the closed loop into the env's model.
 `make_controller(name)` resolves a CLI name (a baseline or PATH.onnx) for every caller.
 
 `step_commands` serves many controllers at once (lockstep trials, the closed loop's envs):

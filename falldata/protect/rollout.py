@@ -107,8 +107,7 @@ def rollout_protective_episodes(
         if t.fields is None:
             shared.load_from(k, t.model)
         else:
-            for name, values in shared.values.items():
-                values[k] = t.fields[name]
+            shared.load_values(k, t.fields)
     warnings_before = [d.warning[_BADQACC].number for d in datas]
     running = list(range(len(trials)))
     try:

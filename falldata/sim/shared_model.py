@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import copy as _copy
 from types import SimpleNamespace
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -47,8 +47,12 @@ class SharedModel:
 
     def load_from(self, k: int, model: mujoco.MjModel) -> None:
         """Simulation k's values become `model`'s (e.g. an episode's edited model copy)."""
+        self.load_values(k, {name: getattr(model, name) for name in self.fields})
+
+    def load_values(self, k: int, fields: Mapping[str, np.ndarray]) -> None:
+        """Simulation k's values become `fields` ({name: value} for every per-simulation field)."""
         for name, values in self.values.items():
-            values[k] = getattr(model, name)
+            values[k] = fields[name]
         if self._loaded == k:
             self._loaded = None
 
