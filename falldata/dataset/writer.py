@@ -1,8 +1,8 @@
 """Write a dataset: simulated episodes into shards, the shards and manifests onto storage.
 
-`encode_shard` turns one shard's episodes into its three files (frame table, episode table,
-partial stats), each written atomically (temp + rename); the episode table is written last
-and marks the shard complete. `DatasetWriter` owns a whole dataset while it is generated:
+`encode_shard` turns one shard's episodes into the bytes of its three files (frame table,
+episode table, partial stats); the writer stores each atomically (temp + rename), the
+episode table last, which marks the shard complete. `DatasetWriter` owns a whole dataset while it is generated:
 create or resume it, add shards in shard order, save the manifests, finalize.
 """
 
