@@ -78,6 +78,10 @@ def generate(
         help="TOML/JSON overrides of factor settings, e.g. \\[sensor_noise] scale_range = [20, 50] "
              "(fields: see each factor's config in falldata/sim/factors/; part of the config hash)."),
     shard_size: int = typer.Option(GENERATE.episodes_per_shard, "--shard-size", help="Episodes per Parquet shard."),
+    record: str = typer.Option(
+        GENERATE.record, "--record",
+        help="Recording profile: full (every column, ~2.2 kB/step) or lean (~0.63 kB/step: no physics_state, "
+             "policy_input, pd_target; re-simulated exactly where needed, e.g. sample-init, view)."),
     post_impact_s: float = typer.Option(
         EPISODE.post_impact_s, "--post-impact-s",
         help="Seconds recorded after a fall's first non-foot contact (s, >= 0; the fall is confirmed "
@@ -104,7 +108,7 @@ def generate(
         factor_settings=factor_settings, episodes_per_shard=shard_size, progress=progress and sys.stderr.isatty(),
         episode_config=EpisodeConfig(post_impact_s=post_impact_s, recovery_window_s=recovery_window_s,
                                      command_resample_s=command_resample_s),
-        executor=executor, ray_address=address,
+        executor=executor, ray_address=address, record=record,
     )
     print_summary(summary)
     if mcap:

@@ -26,7 +26,7 @@ from falldata.errors import FalldataError
 from falldata.progress import Progress
 from falldata.sim.executors import RayExecutor, WorkerSetup, run_shards, shard_episode_ids
 from falldata.sim.factors.cooccurrence import load_table, read_settings_file
-from falldata.sim.columns import frame_features
+from falldata.sim.columns import check_record_profile, recorded_features
 from falldata.contracts.walking import NominalPolicy
 from falldata.sim.robot import build_robot
 
@@ -101,14 +101,18 @@ def generate_dataset(
     executor: str = "process",
     ray_address: str | None = None,
     filesystem: pafs.FileSystem | None = None,
+    record: str = "full",
     log: Callable[[str], None] | None = None,
 ) -> GenerateSummary:
     """Generate (or resume) a dataset until `episodes` episodes or `falls` falls exist.
 
     `out_dir` is a local path or a URI pyarrow understands (or a path inside `filesystem`).
     Resuming re-simulates damaged or missing shards, one line each through `log` (default: stderr).
+    `record` is the recording profile (falldata.sim.columns.RECORD_PROFILES): `lean` leaves out
+    the columns falldata.resimulate recomputes exactly.
     """
     target = _validate_options(episodes, falls, max_factors, workers, episodes_per_shard, episode_config, executor)
+    check_record_profile(record)
     workers = workers or os.cpu_count() or 1
     if executor == "ray":
         RayExecutor.import_ray()
@@ -126,9 +130,9 @@ def generate_dataset(
         seed=seed, max_factors=max_factors, policy=policy, policy_sha256=pol.contract.sha256,
         robot_sha256=robot.model_sha256, factor_table=table.to_json(), episodes_per_shard=episodes_per_shard,
         episode=episode_config, training_noise=dict(pol.contract.training_noise or {}),
-        factor_settings=settings,
+        factor_settings=settings, record=record,
     )
-    features = frame_features(robot)
+    features = recorded_features(robot, record)
     key = "falls" if falls is not None else "episodes"
     writer = DatasetWriter(Storage(out_dir, filesystem), config, pol.contract, robot, features, log=log)
     writer.open(key, target)

@@ -86,10 +86,25 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
 PARQUET_OPTIONS = {"compression": "zstd", "compression_level": 3}
 
 
+def _dictionary_columns(table: pa.Table) -> list[str]:
+    """Columns worth dictionary-encoding: all but floating-point ones (and lists of them).
+
+    Simulated floats almost never repeat; a dictionary page per float column only to fall
+    back to plain encoding made a shard's frame table ~1.5x larger (972 vs 627 bytes/step on
+    the lean columns of the demo dataset).
+    """
+    def floating(t: pa.DataType) -> bool:
+        while pa.types.is_list(t) or pa.types.is_fixed_size_list(t) or pa.types.is_large_list(t):
+            t = t.value_type
+        return pa.types.is_floating(t)
+
+    return [f.name for f in table.schema if not floating(f.type)]
+
+
 def parquet_bytes(table: pa.Table) -> bytes:
     """`table` as a Parquet file in memory, for atomic_write_bytes / Storage."""
     sink = io.BytesIO()
-    pq.write_table(table, sink, **PARQUET_OPTIONS)
+    pq.write_table(table, sink, use_dictionary=_dictionary_columns(table), **PARQUET_OPTIONS)
     return sink.getvalue()
 
 

@@ -24,7 +24,8 @@ def totals(shards: list[dict]) -> dict[str, int]:
     return {key: sum(s.get(key, 0) for s in shards) for key in keys}
 
 
-def info_json(features: dict[str, Feature], shards: list[dict]) -> dict:
+def info_json(features: dict[str, Feature], shards: list[dict], record: str = "full") -> dict:
+    """LeRobot v3 meta/info.json; `recording_profile` (falldata's key) names the columns' profile."""
     count = totals(shards)
     feats = {name: {"dtype": f.dtype, "shape": list(f.shape), "names": None} for name, f in INDEX_FEATURES.items()}
     for name, f in features.items():
@@ -44,6 +45,7 @@ def info_json(features: dict[str, Feature], shards: list[dict]) -> dict:
         "data_path": DATA_PATH,
         "video_path": None,
         "features": feats,
+        "recording_profile": record,
     }
 
 

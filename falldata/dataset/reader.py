@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 from falldata.dataset.layout import INFO_PATH, MANIFEST_PATH
 from falldata.dataset.storage import Storage
 from falldata.errors import FalldataError
+from falldata.sim.columns import RECORD_PROFILES
 
 
 @dataclass
@@ -32,6 +33,24 @@ class Dataset:
     @property
     def shards(self) -> list[dict]:
         return self.manifest["shards"]
+
+    @property
+    def recording_profile(self) -> str:
+        """Which frame columns the dataset stores (falldata.sim.columns.RECORD_PROFILES)."""
+        return self.info.get("recording_profile", "full")
+
+    @property
+    def stored_columns(self) -> set[str]:
+        return set(self.info.get("features", {}))
+
+    def _check_stored(self, columns: Sequence[str] | None) -> None:
+        absent = [c for c in columns or () if c not in self.stored_columns]
+        if absent:
+            dropped = RECORD_PROFILES.get(self.recording_profile, ())
+            why = (f"the {self.recording_profile} recording profile leaves {', '.join(absent)} out "
+                   "(falldata.resimulate recomputes such columns exactly; or generate with --record full)"
+                   if all(c in dropped for c in absent) else f"no column {', '.join(absent)}")
+            raise FalldataError(f"dataset {self.root}: {why}")
 
     def _read(self, relative: str, columns: Sequence[str] | None = None, filters=None) -> pa.Table:
         try:
@@ -63,12 +82,14 @@ class Dataset:
 
     def episode_frames(self, episode_index: int, columns: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Columns of one episode as numpy arrays [length, *shape] (list columns stacked)."""
+        self._check_stored(columns)
         shard = self._shard_of(episode_index)
         table = self._read(shard["data_file"], columns, filters=[("episode_index", "=", episode_index)])
         return table_to_numpy(table)
 
     def frames(self, columns: Sequence[str] | None = None) -> pl.LazyFrame:
         """All frames, lazily (polars scan over the data shards)."""
+        self._check_stored(columns)
         files = [self.storage.path(s["data_file"]) for s in self.shards]
         if not files:
             raise FalldataError(f"dataset {self.root} has no episodes yet")

@@ -317,7 +317,7 @@ class DatasetWriter:
 
     def _check_info(self) -> None:
         """meta/info.json follows from the shards: rewrite it when it does not match them."""
-        expected = info_json(self.features, self.shards)
+        expected = info_json(self.features, self.shards, self.config.record)
         if not self.storage.exists(INFO_PATH):
             what = "missing"
         else:
@@ -399,7 +399,7 @@ class DatasetWriter:
 
     def save(self) -> None:
         """meta/info.json and meta/falldata.json for the shards written so far."""
-        self.storage.write_json(INFO_PATH, info_json(self.features, self.shards))
+        self.storage.write_json(INFO_PATH, info_json(self.features, self.shards, self.config.record))
         manifest = falldata_json(self.config, self.policy, self.robot, self.shards, self.features)
         self.storage.write_json(MANIFEST_PATH, {**manifest, **self.manifest_extra})
 

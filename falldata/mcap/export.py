@@ -100,6 +100,7 @@ class _Source:
         if list(self.robot.body_names) != list(robot.get("body_names", self.robot.body_names)):
             raise FalldataError(f"dataset {self.dataset.root}: robot bodies differ from the dataset's")
         self.mujoco = mujoco
+        self.resimulator = None
         self.state_spec = PHYSICS_STATE_SPEC
         self.data = mujoco.MjData(self.robot.model)
         model = self.robot.model
@@ -107,6 +108,14 @@ class _Source:
         names = {int(b): n for b, n in zip(self.robot.body_ids, self.robot.body_names)}
         self.parent_names = [WORLD_FRAME if int(p) == 0 else names.get(int(p), model.body(int(p)).name)
                              for p in self.parent_ids]
+
+    def episode_frames(self, episode_index: int) -> dict[str, np.ndarray]:
+        """The episode's _FRAME_COLUMNS; a lean recording's missing ones are re-simulated (falldata.resimulate)."""
+        from falldata.resimulate import Resimulator, episode_frames
+
+        if not set(_FRAME_COLUMNS) <= self.dataset.stored_columns and self.resimulator is None:
+            self.resimulator = Resimulator(self.dataset)
+        return episode_frames(self.dataset, episode_index, _FRAME_COLUMNS, self.resimulator)
 
     def body_poses(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World poses (xpos [T, n, 3], xquat [T, n, 4] wxyz) of all model bodies per stored state."""
@@ -225,7 +234,7 @@ def _write_episode(source: _Source, episode_index: int, out_path: Path) -> Path:
     dataset, robot = source.dataset, source.robot
     row = dataset.episode_row(int(episode_index))
     try:
-        frames = dataset.episode_frames(int(episode_index), _FRAME_COLUMNS)
+        frames = source.episode_frames(int(episode_index))
     except KeyError as exc:
         raise FalldataError(f"dataset {dataset.root}: frame table lacks column {exc}") from None
     steps = len(frames["frame_index"])

@@ -42,6 +42,7 @@ from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.contracts.walking import CONTROL_DT_S, OBS_DIM, NominalPolicy
 from falldata.progress import counter
+from falldata.resimulate import Resimulator, episodes_frames
 from falldata.sim.restore import episode_model, mismatch_gain_scale, model_edits, restore_step
 from falldata.sim.robot import RobotModel, build_robot
 
@@ -121,38 +122,55 @@ def recorded_candidate(frames: dict[str, np.ndarray], robot_joint_order: np.ndar
 
 def stage_two_candidates(dataset, robot: RobotModel, predictor: StreamingPredictor, threshold: float,
                          default_joint_pos: np.ndarray, max_per_episode: int, progress=None):
-    """Unsafe pre-impact steps of every valid falling episode, as the predictor sees them."""
+    """Unsafe pre-impact steps of every valid falling episode, as the predictor sees them.
+
+    A lean dataset lacks the physics state: the episodes with an unsafe step are re-simulated
+    for it (falldata.resimulate, checked bit for bit against their recording).
+    """
     episodes = dataset.episodes()
     falls = episodes.filter(episodes["valid"] & episodes["fell"])
     manifest_joints = list(dataset.manifest["robot"]["joint_names"])
     order = np.array([manifest_joints.index(j) for j in robot.joint_names])
-    columns = sorted(set(predictor.columns) | set(CANDIDATE_COLUMNS) | {"timestamp"})
+    wanted = sorted(set(predictor.columns) | set(CANDIDATE_COLUMNS) | {"timestamp"})
+    columns = [c for c in wanted if c in dataset.stored_columns]
+    restored = [c for c in wanted if c not in dataset.stored_columns]
+    resimulator = Resimulator(dataset) if restored else None
     rows = list(falls.iter_rows(named=True))
     for start in range(0, len(rows), EPISODES_PER_PREDICTOR_CALL):
         chunk = rows[start: start + EPISODES_PER_PREDICTOR_CALL]
         chunk_frames = [dataset.episode_frames(row["episode_index"], columns) for row in chunk]
         probs = predictor.fall_probs([predictor.features(frames) for frames in chunk_frames])
-        for row, frames, prob in zip(chunk, chunk_frames, probs):
-            yield from _unsafe_steps(row, frames, prob, order, threshold, default_joint_pos, max_per_episode)
+        steps = [_unsafe_steps(row, frames, prob, threshold, max_per_episode)
+                 for row, frames, prob in zip(chunk, chunk_frames, probs)]
+        if restored:
+            again = [row["episode_index"] for row, k in zip(chunk, steps) if k]
+            for i, frames in zip(again, episodes_frames(dataset, again, restored + CHECKED_ON_RESIM,
+                                                        resimulator)):
+                chunk_frames[[row["episode_index"] for row in chunk].index(i)].update(frames)
+        for row, frames, prob, unsafe in zip(chunk, chunk_frames, probs, steps):
+            for k in unsafe:
+                yield recorded_candidate(frames, order, default_joint_pos, k, row["factors_json"], {
+                    "episode_index": row["episode_index"], "frame_index": k,
+                    "time_s": float(frames["timestamp"][k]), "fall_prob": float(prob[k]),
+                    "time_to_impact_s": float(row["impact_time_s"] - frames["timestamp"][k]),
+                })
             if progress is not None:
                 progress()
 
 
-def _unsafe_steps(row: dict, frames: dict, prob: np.ndarray, order: np.ndarray, threshold: float,
-                  default_joint_pos: np.ndarray, max_per_episode: int):
-    """One falling episode's candidates: its pre-impact steps with fall_prob >= threshold."""
+#: Stored columns re-read with the re-simulated ones, so that each is checked against its recording.
+CHECKED_ON_RESIM = ["timestamp", *RECORDED_FRAME_COLUMNS]
+
+
+def _unsafe_steps(row: dict, frames: dict, prob: np.ndarray, threshold: float, max_per_episode: int) -> list[int]:
+    """One falling episode's candidate steps: its pre-impact steps with fall_prob >= threshold."""
     impact_step = int(np.floor(row["impact_time_s"] / CONTROL_DT_S + 1e-9))
     steps = [k for k in range(min(impact_step + 1, len(prob))) if prob[k] >= threshold
              and frames["timestamp"][k] < row["impact_time_s"]]
     if max_per_episode and len(steps) > max_per_episode:
         pick = np.linspace(0, len(steps) - 1, max_per_episode).round().astype(int)
         steps = [steps[i] for i in pick]
-    for k in steps:
-        yield recorded_candidate(frames, order, default_joint_pos, k, row["factors_json"], {
-            "episode_index": row["episode_index"], "frame_index": k,
-            "time_s": float(frames["timestamp"][k]), "fall_prob": float(prob[k]),
-            "time_to_impact_s": float(row["impact_time_s"] - frames["timestamp"][k]),
-        })
+    return steps
 
 
 def _lowest_clearance_height(model, data, robot: RobotModel) -> float:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import mujoco
 
 from falldata.contracts.walking import OBS_DIM
+from falldata.errors import FalldataError
 from falldata.sim.factors import FACTOR_NAMES
 from falldata.sim.robot import RobotModel
 
@@ -58,6 +59,29 @@ def frame_features(robot: RobotModel) -> dict[str, Feature]:
         "peak.ground_impulse_ns": Feature("float32", (1,), ("impulse",), "N*s",
                                           "J_step of the step: max over its substeps of |vector sum of all ground contact forces| * dt"),
     }
+
+
+#: Recording profiles (`generate --record`): the frame columns each one leaves out.
+#: `lean` drops what can be recomputed exactly by re-simulating the episode from its
+#: (seed, index, config) (falldata.resimulate): the float64 physics state, the nominal
+#: policy's noised input and the applied PD target (latency and actuator factors act on it).
+#: It keeps what labels, the predictor, the report and the damage tables read.
+RECORD_PROFILES: dict[str, tuple[str, ...]] = {
+    "full": (),
+    "lean": ("physics_state", "observation.policy_input", "pd_target"),
+}
+
+
+def check_record_profile(profile: str) -> str:
+    if profile not in RECORD_PROFILES:
+        raise FalldataError(f"--record must be one of {', '.join(RECORD_PROFILES)}, got {profile!r}")
+    return profile
+
+
+def recorded_features(robot: RobotModel, profile: str = "full") -> dict[str, Feature]:
+    """The frame columns a dataset of recording `profile` stores (frame_features less the dropped ones)."""
+    dropped = RECORD_PROFILES[check_record_profile(profile)]
+    return {name: f for name, f in frame_features(robot).items() if name not in dropped}
 
 
 #: Columns every LeRobot v3 frame table has (scalars).

@@ -43,6 +43,8 @@ class GenerateConfig:
     #: Per-factor overrides of the factors' default settings (factor -> field -> value), e.g.
     #: {"sensor_noise": {"scale_range": [20, 50]}}; `generate --factor-settings FILE`.
     factor_settings: dict = field(default_factory=dict)
+    #: Recording profile (falldata.sim.columns.RECORD_PROFILES): which frame columns are stored.
+    record: str = "full"
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -65,6 +67,8 @@ class GenerateConfig:
 
         payload = self.to_json()
         payload.pop("policy")
+        if payload["record"] == "full":
+            payload.pop("record")     # full datasets written before profiles existed keep their hash
         payload["falldata_version"] = __version__
         payload["factor_configs"] = self.factor_configs()
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -68,13 +68,15 @@ _DATASET_COLUMNS = (
 
 def _load_dataset(root: Path, episode: int | None) -> EpisodeData:
     from falldata.dataset.reader import open_dataset
+    from falldata.resimulate import episode_frames
 
     if episode is None:
         raise FalldataError(f"{root} is a dataset: pass the episode to view (--episode ID)")
     dataset = open_dataset(root)
     row = dataset.episode_row(int(episode))
     try:
-        frames = dataset.episode_frames(int(episode), _DATASET_COLUMNS)
+        # A lean recording has no physics_state: the episode is re-simulated for it (~1 s).
+        frames = episode_frames(dataset, int(episode), _DATASET_COLUMNS)
     except KeyError as exc:
         raise FalldataError(f"dataset {root}: frame table lacks column {exc}") from None
     if len(frames["frame_index"]) == 0:
