@@ -16,7 +16,8 @@
 (d) the extrapolated wall time of a paper-scale run (81,920 trajectories) on 2 cores, at the
     steady 2-worker rate;
 (e) bytes per recorded step on disk (the Parquet files of the N-episode 1-worker dataset / its
-    frames).
+    frames), in the full profile as generated and in the lean one (`--record lean`: the same
+    shards re-encoded without the columns it leaves out).
 
 Steps/s are given per wall second and per CPU second of this process (the CPU figure is
 what one core does, and is less disturbed by other load on the machine). The default run
@@ -44,7 +45,7 @@ from falldata.sim.config import GenerateConfig  # noqa: E402
 from falldata.sim.episode import sample_episode  # noqa: E402
 from falldata.sim.factors.cooccurrence import load_table  # noqa: E402
 from falldata.sim.restore import apply_model_edits, model_edits  # noqa: E402
-from falldata.sim.columns import PHYSICS_STATE_SPEC  # noqa: E402
+from falldata.sim.columns import PHYSICS_STATE_SPEC, RECORD_PROFILES  # noqa: E402
 from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy  # noqa: E402
 from falldata.sim.robot import SUBSTEPS, build_robot  # noqa: E402
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS  # noqa: E402
@@ -137,6 +138,16 @@ def parquet_bytes(root: Path) -> tuple[int, int]:
     data = sum(p.stat().st_size for p in (root / "data").rglob("*.parquet")) if (root / "data").exists() else 0
     total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
     return data, total
+
+
+def lean_bytes(root: Path) -> int:
+    """Bytes the frame Parquet files under data/ take re-encoded in the lean profile."""
+    import pyarrow.parquet as pq
+
+    from falldata.dataset.layout import parquet_bytes as encode
+
+    return sum(len(encode(pq.read_table(p).drop_columns(list(RECORD_PROFILES["lean"]))))
+               for p in (root / "data").rglob("*.parquet"))
 
 
 def fmt_rate(x: float) -> str:
@@ -266,6 +277,11 @@ def main(argv=None) -> int:
                 if frames:
                     rows.append(("(e) bytes per recorded step", f"{data_bytes / frames:,.0f} B",
                                  f"data/*.parquet; {total_bytes / frames:,.0f} B with metadata; {frames:,} frames"))
+                    lean = lean_bytes(Path(tmp) / f"w1-{n}")
+                    rows.append(("(e) bytes per recorded step, lean", f"{lean / frames:,.0f} B",
+                                 f"the same shards without {', '.join(RECORD_PROFILES['lean'])} "
+                                 f"({data_bytes / lean:.1f}x smaller; paper scale ~{lean / frames * 230 * PAPER_TRAJECTORIES / 1e9:.0f} GB "
+                                 "at 230 steps per episode)"))
 
     load_end = os.getloadavg()[0]
     rows.append(("machine load (1 min avg)", f"{load_start:.1f} / {load_end:.1f}",

@@ -1,6 +1,6 @@
 """Fall-predictor speed: training throughput and streaming ONNX inference latency.
 
-    .venv/bin/python bench/predictor.py [--sequences 8192] [--epochs 1] [--threads N]
+    .venv/bin/python bench/predictor.py [--sequences 8192] [--epochs 1] [--threads N] [--run RUN_DIR ...]
 
 Training: SYNTHETIC random sequences (features ~ N(0, 1), lengths uniform in 150..350
 steps, mean 250 like the paper's trajectories; each labelled safe / ambiguous / falling
@@ -8,6 +8,8 @@ with 2T/3, T-0.1 s boundaries: synthetic sequences have no factor onset, where t
 default t1 = max(2T/3, onset) is 2T/3), run through the real training loop
 (predictor.train.fit: batches of 4096, length-bucketed chunks, Adam). The figure is
 sequences/s, extrapolated to the paper-scale run (65,536 training sequences x 5 epochs).
+`--run RUN_DIR` (a real `train-predictor` run, e.g. at paper scale) prints its measured
+training time and sequences/s next to the synthetic extrapolation of this same process.
 Latency: one 50 Hz step of predictor.onnx (batch 1, explicit hidden state) with
 onnxruntime on one thread, median and p99 over many steps.
 """
@@ -15,6 +17,7 @@ onnxruntime on one thread, median and p99 over many steps.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -80,6 +83,21 @@ def bench_training(arch: str, n: int, epochs: int, threads: int | None) -> float
     return rate
 
 
+def report_run(run_dir: Path, synthetic_rate: float | None) -> None:
+    """A real training run's measured fit time next to the synthetic extrapolation to its size."""
+    metrics = json.loads((run_dir / "train_metrics.json").read_text())
+    train = json.loads((run_dir / "config.json").read_text())["train"]
+    sequences, epochs = metrics["train_sequences"], train["epochs"]
+    line = (f"run {run_dir}: {sequences:,} training sequences x {epochs} epochs (batch {train['batch_size']}): "
+            f"measured fit {metrics['fit_s']:.0f} s ({metrics['fit_s'] / 60:.1f} min), "
+            f"{metrics['sequences_per_s']:.0f} sequences/s")
+    if synthetic_rate:
+        predicted = sequences * epochs / synthetic_rate
+        line += (f"; synthetic extrapolation {predicted:.0f} s ({predicted / 60:.1f} min, batch 4096): "
+                 f"measured / extrapolated {metrics['fit_s'] / predicted:.2f}")
+    print(line)
+
+
 def bench_loading(dataset_dir: Path) -> None:
     """Real-data part of a run: reading shards and building features (train_predictor minus fit)."""
     from falldata.dataset.reader import open_dataset
@@ -130,12 +148,16 @@ def main() -> None:
     parser.add_argument("--arch", choices=["gru", "mlp", "both"], default="both")
     parser.add_argument("--dataset", type=Path, default=None,
                         help="also time loading this real dataset (writes label set 'bench' into it)")
+    parser.add_argument("--run", type=Path, action="append", default=[],
+                        help="a real training run to report next to the extrapolation (repeatable)")
     args = parser.parse_args()
     if args.dataset is not None:
         bench_loading(args.dataset)
     archs = ["gru", "mlp"] if args.arch == "both" else [args.arch]
-    for arch in archs:
-        bench_training(arch, args.sequences, args.epochs, args.threads)
+    rates = {arch: bench_training(arch, args.sequences, args.epochs, args.threads) for arch in archs}
+    for run_dir in args.run:
+        arch = json.loads((run_dir / "config.json").read_text())["arch"]
+        report_run(run_dir, rates.get(arch))
     for arch in archs:
         bench_latency(arch, args.steps)
 
