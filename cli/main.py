@@ -172,12 +172,16 @@ def train_predictor_cmd(
     epochs: int = typer.Option(5, "--epochs", help="Training epochs."),
     seed: int = typer.Option(0, "--seed", help="Seed of the 80/20 episode split and initialisation."),
     batch_size: int = typer.Option(4096, "--batch-size", help="Sequences per batch."),
+    lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate (> 0)."),
+    lr_schedule: str = typer.Option("constant", "--lr-schedule",
+                                    help="constant, or cosine (annealed to 0 over all optimizer steps)."),
+    hidden_size: int = typer.Option(64, "--hidden-size", help="GRU units (the paper's 64; gru only)."),
 ) -> None:
     """Train the GRU fall predictor (Adam 1e-3, weight decay 1e-4) and export predictor.onnx."""
     from predictor.train import train_predictor
 
     summary = run(train_predictor, dataset, out, labels=labels, arch=arch, mask=mask, epochs=epochs, seed=seed,
-                  batch_size=batch_size, log=typer.echo)
+                  batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, hidden_size=hidden_size, log=typer.echo)
     typer.echo(f"{summary.run_dir}: {summary.arch}, {summary.train_episodes} train / {summary.val_episodes} val "
                f"episodes, val loss {summary.val_loss:.4f}, {summary.sequences_per_s:.0f} sequences/s, "
                f"{summary.elapsed_s:.1f} s")
@@ -192,17 +196,25 @@ def eval_predictor_cmd(
     safe_until: str = typer.Option(DEFAULT_T1, "--safe-until",
                                    help="Stable steps of a fall: t <= this boundary (label --t1 forms; a plain 2T/3 "
                                         "counts from the episode start, before the perturbation's onset)."),
+    target_far: Optional[float] = typer.Option(
+        None, "--target-far",
+        help="FAR in percent (e.g. 0.04): use the lowest threshold whose FAR on the run's training split is at "
+             "most this, instead of --threshold."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default: RUN_DIR/eval)."),
 ) -> None:
     """FAR (false alarms on safe steps), lead time before impact, misses, per factor, threshold sweep."""
     from predictor.evaluate import eval_predictor
 
-    metrics = run(eval_predictor, run_dir, dataset, split=split, threshold=threshold, safe_until=safe_until)
+    metrics = run(eval_predictor, run_dir, dataset, split=split, threshold=threshold, safe_until=safe_until,
+                  out_dir=out, target_far=None if target_far is None else target_far / 100.0)
     lead = metrics.get("lead_time_mean_s")
     typer.echo(
         f"FAR {100 * metrics['far']:.3f}% over {metrics['n_safe_steps']} safe steps; lead time "
         f"{'n/a' if lead is None else f'{lead:.3f} s'} over {metrics['n_falls']} falls; detected >= 0.1 s before "
         f"impact {100 * metrics['detected_before_0_1s_share']:.1f}%, missed {100 * metrics['missed_share']:.1f}%\n"
-        f"wrote {Path(run_dir) / 'eval'}"
+        f"at threshold {metrics['threshold']:.6g}"
+        f"{' (calibrated on the training split)' if metrics.get('threshold_calibration') else ''}; "
+        f"wrote {out or Path(run_dir) / 'eval'}"
     )
 
 

@@ -30,7 +30,7 @@ from predictor.batching import batches, chunks
 from predictor.data import Normalizer, Sequences, load_sequences
 from predictor.features import feature_spec
 from predictor.metrics import (
-    DEFAULT_THRESHOLDS, EpisodePrediction, compute_metrics, lead_time_distribution, per_fall, threshold_sweep,
+    DEFAULT_THRESHOLDS, EpisodePrediction, calibrated_threshold, compute_metrics, lead_time_distribution, per_fall, threshold_sweep,
 )
 from predictor.threads import default_threads
 from predictor.train import EVAL_DIR, check_features, load_model, read_run_config
@@ -143,11 +143,25 @@ def _sweep_csv(rows: list[dict]) -> bytes:
 
 
 def eval_predictor(run_dir: Path, dataset_dir: Path, split: str = "val", threshold: float = 0.5,
-                   safe_until: str = DEFAULT_SAFE_UNTIL, out_dir: Path | None = None) -> dict:
-    """Evaluate the run at `run_dir` on `dataset_dir`; returns (and writes) the metrics dict."""
+                   safe_until: str = DEFAULT_SAFE_UNTIL, out_dir: Path | None = None,
+                   target_far: float | None = None) -> dict:
+    """Evaluate the run at `run_dir` on `dataset_dir`; returns (and writes) the metrics dict.
+
+    `target_far` (a fraction, e.g. 0.0004 for the paper's 0.04%): instead of `threshold`, use the
+    lowest threshold whose FAR on the run's *training* split is <= target_far.
+    """
     if not 0.0 < threshold <= 1.0:
         raise FalldataError(f"--threshold must be in (0, 1], got {threshold}")
+    if target_far is not None and not 0.0 <= target_far < 1.0:
+        raise FalldataError(f"--target-far must be in [0, 100) percent, got {100 * target_far:g}")
     run_dir = Path(run_dir)
+    calibration = None
+    if target_far is not None:
+        _, train_preds = episode_predictions(run_dir, Path(dataset_dir), "train", safe_until)
+        threshold = calibrated_threshold(train_preds, target_far)
+        calibration = {"split": "train", "target_far": target_far, "threshold": threshold,
+                       "train_far": compute_metrics(train_preds, threshold)["far"]}
+        del train_preds
     config, preds = episode_predictions(run_dir, Path(dataset_dir), split, safe_until)
     metrics = compute_metrics(preds, threshold)
     falls = per_fall(preds, threshold)
@@ -167,6 +181,7 @@ def eval_predictor(run_dir: Path, dataset_dir: Path, split: str = "val", thresho
         "labels": config["labels"],
         "mask_ambiguous": config["mask_ambiguous"],
         "safe_until": safe_until,
+        "threshold_calibration": calibration,
         "definitions": {
             "stable_steps": f"recovered episodes: all steps; falls: t <= {safe_until} (t = frame_index / fps, "
                             f"onset = the episode's first factor onset, s from episode start)",

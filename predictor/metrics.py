@@ -80,6 +80,19 @@ def compute_metrics(preds: list[EpisodePrediction], threshold: float) -> dict:
     }
 
 
+def calibrated_threshold(preds: list[EpisodePrediction], far_target: float) -> float:
+    """The lowest threshold whose FAR on `preds` is <= `far_target` (a fraction): chosen on the
+    training split, it is then applied unchanged to held-out episodes."""
+    stable = np.sort(np.concatenate([p.fall_prob[p.stable] for p in preds]))[::-1]
+    allowed = int(np.floor(far_target * len(stable) + 1e-9))     # false alarms the target permits
+    one = stable.dtype.type(1.0)
+    if allowed >= len(stable):
+        return float(np.nextafter(stable.dtype.type(0.0), one))
+    # Alarms are fall_prob >= threshold, compared in the probabilities' own precision (float32
+    # from a model: a float64 threshold one ulp above would round back onto the value itself).
+    return float(min(np.nextafter(stable[allowed], one), one))
+
+
 def lead_time_distribution(lead_times: list[float | None]) -> dict:
     detected = np.asarray([x for x in lead_times if x is not None], dtype=np.float64)
     if detected.size == 0:

@@ -67,9 +67,10 @@ class WindowMLP(nn.Module):
         return self.net(self.windows(x))
 
 
-def build_model(arch: str, n_features: int) -> nn.Module:
+def build_model(arch: str, n_features: int, hidden_size: int | None = None) -> nn.Module:
+    """`hidden_size`: the GRU's units (default HIDDEN_SIZE, the paper's); the MLP has none."""
     if arch == "gru":
-        return GRUPredictor(n_features)
+        return GRUPredictor(n_features, hidden_size or HIDDEN_SIZE)
     if arch == "mlp":
         return WindowMLP(n_features)
     raise FalldataError(f"unknown --arch {arch!r}: choose one of {', '.join(ARCHS)}")

@@ -38,7 +38,7 @@ from falldata.contracts.predictor import INPUTS, OUTPUTS
 from predictor.export import onnx_bytes
 from predictor.features import feature_spec
 from predictor.memory import keep_freed_memory
-from predictor.models import ARCHS, build_model
+from predictor.models import ARCHS, HIDDEN_SIZE, build_model
 from predictor.threads import ThreadGovernor, default_threads, wanted_threads
 
 RUN_FORMAT = "falldata-predictor-run"
@@ -52,6 +52,7 @@ ONNX = "predictor.onnx"
 EVAL_DIR = "eval"
 EVAL_FILES = ("metrics.json", "threshold_sweep.csv", "threshold_sweep.png")
 Log = Callable[[str], None] | None
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -63,6 +64,8 @@ class TrainConfig:
     seed: int = 0
     batch_size: int = 4096             # sequences per optimizer step
     lr: float = 1e-3
+    lr_schedule: str = "constant"      # constant | cosine (to 0 over all optimizer steps)
+    hidden_size: int = HIDDEN_SIZE     # GRU units (the paper's 64)
     weight_decay: float = 1e-4
     val_fraction: float = 0.2
     chunk_steps: int = DEFAULT_CHUNK_STEPS   # padded steps per forward/backward piece (speed only)
@@ -110,17 +113,20 @@ def fit(model, train: Sequences, y_train: np.ndarray, val: Sequences, y_val: np.
     """Train `model` in place on normalised sequences; returns the loss history."""
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 0xBA7C])
-    history = {"step_epoch": [], "step_loss": [], "step_threads": [], "step_s": [],
+    steps = cfg.epochs * len(batches(len(train), cfg.batch_size, None))
+    schedule = (torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps)
+                if cfg.lr_schedule == "cosine" else None)
+    history = {"step_epoch": [], "step_loss": [], "step_lr": [], "step_threads": [], "step_s": [],
                "epoch": [], "train_loss": [], "val_loss": [], "val_accuracy": []}
     governor = governor or ThreadGovernor(torch.get_num_threads(), adaptive=False)
     model.train()
     with keep_freed_memory():
         for epoch in range(cfg.epochs):
-            _epoch(model, optimizer, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor)
+            _epoch(model, optimizer, schedule, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor)
     return history
 
 
-def _epoch(model, optimizer, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor) -> None:
+def _epoch(model, optimizer, schedule, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor) -> None:
     """One pass over the training set in random batches, then the validation loss."""
     epoch_batches = batches(len(train), cfg.batch_size, rng)
     epoch_total, epoch_count = 0.0, 0
@@ -140,7 +146,10 @@ def _epoch(model, optimizer, train, y_train, val, y_val, cfg, rng, epoch, histor
             (loss / counted).backward()       # accumulates the full-batch mean gradient
             batch_loss += float(loss.detach())
             governor.record(time.perf_counter() - piece_started, piece.x.shape[0] * piece.x.shape[1])
+        history["step_lr"].append(optimizer.param_groups[0]["lr"])
         optimizer.step()
+        if schedule is not None:
+            schedule.step()
         governor.warm()
         history["step_threads"].append(threads_used)
         history["step_s"].append(time.perf_counter() - batch_started)
@@ -180,18 +189,21 @@ def _plot_curve(history: dict, title: str) -> bytes:
 
 def train_predictor(dataset_dir: Path, out: Path, labels: str = "default", arch: str = "gru", mask: bool = True,
                     epochs: int = 5, seed: int = 0, batch_size: int = 4096, threads: int | None = None,
+                    lr: float = 1e-3, lr_schedule: str = "constant", hidden_size: int = HIDDEN_SIZE,
                     log: Log = None) -> TrainSummary:
     """Train a fall predictor on DATASET's label set `labels`; write the run to `out`."""
     cfg = TrainConfig(labels=labels, arch=arch, mask=mask, epochs=epochs, seed=seed, batch_size=batch_size,
-                      threads=threads)
+                      threads=threads, lr=lr, lr_schedule=lr_schedule, hidden_size=hidden_size)
     return train_with_config(Path(dataset_dir), Path(out), cfg, log)
 
 
 def train_with_config(dataset_dir: Path, out: Path, cfg: TrainConfig, log: Log = None) -> TrainSummary:
     if cfg.arch not in ARCHS:
         raise FalldataError(f"unknown --arch {cfg.arch!r}: choose one of {', '.join(ARCHS)}")
-    if cfg.epochs < 1 or cfg.batch_size < 1:
-        raise FalldataError("--epochs and the batch size must be positive")
+    if cfg.epochs < 1 or cfg.batch_size < 1 or cfg.hidden_size < 1 or not cfg.lr > 0:
+        raise FalldataError("--epochs, the batch size, --hidden-size and --lr must be positive")
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise FalldataError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
     started = time.perf_counter()
     dataset = open_dataset(dataset_dir)
     label_set = open_labels(dataset, cfg.labels)
@@ -214,7 +226,7 @@ def train_with_config(dataset_dir: Path, out: Path, cfg: TrainConfig, log: Log =
                 ThreadGovernor(wanted_threads(cfg.batch_size), start=threads))
     with governor:
         torch.manual_seed(cfg.seed)
-        model = build_model(cfg.arch, spec.size)
+        model = build_model(cfg.arch, spec.size, cfg.hidden_size)
         fit_started = time.perf_counter()
         history = fit(model, train, y_train, val, y_val, cfg, log, governor)
         fit_s = time.perf_counter() - fit_started
@@ -298,7 +310,7 @@ def load_model(run_dir: Path, config: dict) -> tuple[torch.nn.Module, Normalizer
     run_dir = Path(run_dir)
     try:
         payload = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True)
-        model = build_model(config["arch"], int(config["n_features"]))
+        model = build_model(config["arch"], int(config["n_features"]), config.get("hidden_size"))
         model.load_state_dict(payload["state_dict"])
         normalizer = Normalizer.from_json(config["normalization"])
     except FileNotFoundError:

@@ -19,11 +19,11 @@ from falldata.generate import generate_dataset
 from falldata.labels import AMBIGUOUS, EXCLUDED, FALLING, SAFE, label_dataset, open_labels
 from predictor.ablate import ROWS, T1_2T3, ablate_predictor
 from predictor.batching import IGNORE, chunks, targets
-from predictor.data import Sequences, load_sequences, split_episodes
+from predictor.data import Normalizer, Sequences, load_sequences, split_episodes
 from predictor.evaluate import DEFAULT_SAFE_UNTIL, eval_predictor, predict
 from falldata.contracts.predictor import stream_onnx
 from predictor.features import feature_spec
-from predictor.metrics import EpisodePrediction, compute_metrics
+from predictor.metrics import EpisodePrediction, calibrated_threshold, compute_metrics
 from predictor.train import load_run, train_predictor
 
 FPS = 50.0
@@ -239,6 +239,47 @@ def test_far_and_lead_time_on_constructed_predictions():
     assert high["missed_share"] == pytest.approx(3 / 4)
 
 
+@pytest.mark.unit
+def test_calibrated_threshold_meets_the_target_far_on_its_own_predictions():
+    rng = np.random.default_rng(0)
+    preds = [_prediction(rng.uniform(0, 1, 160), 3.0 if i % 2 else None) for i in range(20)]
+    n_stable = sum(int(p.stable.sum()) for p in preds)
+    for target in (0.0, 0.001, 0.01, 0.2):
+        threshold = calibrated_threshold(preds, target)
+        far = compute_metrics(preds, threshold)["far"]
+        assert far <= target + 1e-12
+        # ... and it is the lowest such threshold: one representable step below lets in one more alarm.
+        below = compute_metrics(preds, float(np.nextafter(threshold, 0.0)))["far"]
+        assert below > target and below - far == pytest.approx(1 / n_stable)
+
+
+@pytest.mark.unit
+def test_cosine_schedule_and_hidden_size():
+    from predictor.export import onnx_bytes
+    from predictor.models import build_model
+    from predictor.train import TrainConfig, fit
+
+    rng = np.random.default_rng(0)
+
+    def synthetic(n):          # random features, 100 steps each: 60 safe, 20 ambiguous, 20 falling
+        labels = np.tile(np.repeat(np.array([SAFE, AMBIGUOUS, FALLING], np.int8), [60, 20, 20]), n)
+        return Sequences(np.arange(n), np.arange(n + 1) * 100, rng.standard_normal((100 * n, 63), np.float32), labels)
+
+    train, val = synthetic(64), synthetic(16)
+    lrs = {}
+    for schedule in ("constant", "cosine"):
+        model = build_model("gru", 63, hidden_size=16)
+        cfg = TrainConfig(epochs=2, batch_size=16, lr_schedule=schedule, hidden_size=16)
+        lrs[schedule] = fit(model, train, targets(train.labels, True), val, targets(val.labels, True), cfg)["step_lr"]
+    assert len(lrs["constant"]) == len(lrs["cosine"]) == 8
+    assert set(lrs["constant"]) == {1e-3}
+    assert lrs["cosine"][0] == 1e-3 and lrs["cosine"] == sorted(lrs["cosine"], reverse=True)
+    assert lrs["cosine"][-1] < 0.05 * 1e-3
+    assert model.state_size == 16
+    session = ort.InferenceSession(onnx_bytes(model.eval(), Normalizer(np.zeros(63), np.ones(63))))
+    assert session.get_inputs()[1].shape[-1] == 16
+
+
 def test_eval_writes_metrics_with_independent_counts(dataset_dir, gru_run):
     metrics = eval_predictor(gru_run, dataset_dir)
     written = json.loads((gru_run / "eval" / "metrics.json").read_text())
@@ -271,6 +312,17 @@ def test_eval_writes_metrics_with_independent_counts(dataset_dir, gru_run):
     assert (gru_run / "eval" / "threshold_sweep.png").stat().st_size > 0
     fars = [r["far"] for r in written["threshold_sweep"]]
     assert fars == sorted(fars, reverse=True)               # FAR falls as the threshold rises
+
+
+def test_eval_with_a_target_far_calibrates_the_threshold_on_the_training_split(dataset_dir, gru_run, tmp_path):
+    metrics = eval_predictor(gru_run, dataset_dir, target_far=0.002, out_dir=tmp_path / "calibrated")
+    calibration = metrics["threshold_calibration"]
+    assert calibration["split"] == "train" and calibration["train_far"] <= 0.002
+    assert metrics["threshold"] == calibration["threshold"] and metrics["split"] == "val"
+    on_train = eval_predictor(gru_run, dataset_dir, split="train", threshold=calibration["threshold"],
+                              out_dir=tmp_path / "train")
+    assert on_train["far"] == calibration["train_far"]
+    assert (tmp_path / "calibrated" / "metrics.json").is_file()
 
 
 def test_ablation_reproduces_the_table_rows(dataset_dir, tmp_path):
