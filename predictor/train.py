@@ -8,7 +8,8 @@ Loss: NLL (cross-entropy over 2 classes) per step, averaged over the batch's cou
     ambiguous segment joins the falling one). With t1 = t2 the flag changes nothing.
   * excluded steps (post-impact, invalid episodes) never count.
 Adam (lr 1e-3, L2 weight decay 1e-4), 5 epochs of batches of 4096 sequences; the split is
-80/20 by episode over the valid episodes, deterministic from the seed; features are
+80/20 over all recorded episode indices, deterministic from the seed, each side keeping its valid
+episodes (81,920 episodes: the paper's 65,536 / 16,384 before invalid ones drop out); features are
 normalised with mean/std of the training split's steps only.
 
 RUN_DIR gets: model.pt (state dict + config), config.json (the deployment contract, see
@@ -209,7 +210,14 @@ def train_with_config(dataset_dir: Path, out: Path, cfg: TrainConfig, log: Log =
     label_set = open_labels(dataset, cfg.labels)
     spec = feature_spec(dataset.manifest)
     usable = {e: lab for e, lab in label_set.of_episode().items() if (lab >= 0).any()}
-    train_eps, val_eps = split_episodes(np.fromiter(usable, dtype=np.int64), cfg.seed, cfg.val_fraction)
+    # The split is over every recorded episode index (81,920 -> the paper's 65,536 / 16,384),
+    # then each side keeps its usable episodes: which episodes diverged cannot move the split.
+    recorded = dataset.episodes()["episode_index"].to_numpy().astype(np.int64)
+    train_eps, val_eps = (side[np.isin(side, np.fromiter(usable, dtype=np.int64))]
+                          for side in split_episodes(recorded, cfg.seed, cfg.val_fraction))
+    if len(train_eps) == 0 or len(val_eps) == 0:
+        raise FalldataError(f"the {len(usable)} usable episode(s) of {dataset.root} leave a split empty; "
+                            "generate more episodes")
     train, val = load_groups(dataset, spec, [{int(e): usable[int(e)] for e in train_eps},
                                              {int(e): usable[int(e)] for e in val_eps}])
     normalizer = Normalizer.fit(train.features)             # training split only

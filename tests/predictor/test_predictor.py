@@ -129,8 +129,10 @@ def test_normalisation_uses_the_training_split_only(dataset_dir, gru_run):
     dataset = open_dataset(dataset_dir)
     train_eps, val_eps = config["split"]["train_episodes"], config["split"]["val_episodes"]
     valid = [e for e, v in zip(dataset.episodes()["episode_index"], dataset.episodes()["valid"]) if v]
-    expected_train, expected_val = split_episodes(np.asarray(valid), seed=0)
-    assert train_eps == expected_train.tolist() and val_eps == expected_val.tolist()
+    # The split is over all recorded episode indices; each side keeps its valid episodes.
+    expected_train, expected_val = split_episodes(np.arange(len(dataset.episodes())), seed=0)
+    assert train_eps == [e for e in expected_train.tolist() if e in valid]
+    assert val_eps == [e for e in expected_val.tolist() if e in valid]
 
     def steps(episodes):
         return np.concatenate([manual_features(dataset, e)[:steps_until_impact(dataset, e)] for e in episodes])
