@@ -142,11 +142,12 @@ def stage_two_candidates(dataset, robot: RobotModel, predictor: StreamingPredict
         probs = predictor.fall_probs([predictor.features(frames) for frames in chunk_frames])
         steps = [_unsafe_steps(row, frames, prob, threshold, max_per_episode)
                  for row, frames, prob in zip(chunk, chunk_frames, probs)]
-        if restored:
-            again = [row["episode_index"] for row, k in zip(chunk, steps) if k]
-            for i, frames in zip(again, episodes_frames(dataset, again, restored + CHECKED_ON_RESIM,
-                                                        resimulator)):
-                chunk_frames[[row["episode_index"] for row in chunk].index(i)].update(frames)
+        if restored:                      # only episodes with a candidate are re-simulated
+            again = [j for j, unsafe in enumerate(steps) if unsafe]
+            frames_again = episodes_frames(dataset, [chunk[j]["episode_index"] for j in again],
+                                           restored + CHECKED_ON_RESIM, resimulator)
+            for j, frames in zip(again, frames_again):
+                chunk_frames[j].update(frames)
         for row, frames, prob, unsafe in zip(chunk, chunk_frames, probs, steps):
             for k in unsafe:
                 yield recorded_candidate(frames, order, default_joint_pos, k, row["factors_json"], {
