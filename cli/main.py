@@ -212,10 +212,20 @@ def eval_predictor_cmd(
         f"FAR {100 * metrics['far']:.3f}% over {metrics['n_safe_steps']} safe steps; lead time "
         f"{'n/a' if lead is None else f'{lead:.3f} s'} over {metrics['n_falls']} falls; detected >= 0.1 s before "
         f"impact {100 * metrics['detected_before_0_1s_share']:.1f}%, missed {100 * metrics['missed_share']:.1f}%\n"
+        f"95% intervals over episodes: FAR {_pct_range(metrics['ci95']['far'])}, lead time "
+        f"{_range(metrics['ci95']['lead_time_mean_s'], 's')}, missed {_pct_range(metrics['ci95']['missed_share'])}\n"
         f"at threshold {metrics['threshold']:.6g}"
         f"{' (calibrated on the training split)' if metrics.get('threshold_calibration') else ''}; "
         f"wrote {out or Path(run_dir) / 'eval'}"
     )
+
+
+def _range(bounds, unit: str = "", scale: float = 1.0, digits: int = 3) -> str:
+    return "n/a" if bounds is None else f"{scale * bounds[0]:.{digits}f}-{scale * bounds[1]:.{digits}f}{unit and ' ' + unit}"
+
+
+def _pct_range(bounds) -> str:
+    return _range(bounds, "%", 100.0)
 
 
 @app.command("ablate-predictor")

@@ -30,7 +30,7 @@ from predictor.batching import batches, chunks
 from predictor.data import Normalizer, Sequences, load_sequences
 from predictor.features import feature_spec
 from predictor.metrics import (
-    DEFAULT_THRESHOLDS, EpisodePrediction, calibrated_threshold, compute_metrics, lead_time_distribution, per_fall, threshold_sweep,
+    DEFAULT_THRESHOLDS, EpisodePrediction, bootstrap_intervals, calibrated_threshold, compute_metrics, lead_time_distribution, per_fall, threshold_sweep,
 )
 from predictor.threads import default_threads
 from predictor.train import EVAL_DIR, check_features, load_model, read_run_config
@@ -164,6 +164,7 @@ def eval_predictor(run_dir: Path, dataset_dir: Path, split: str = "val", thresho
         del train_preds
     config, preds = episode_predictions(run_dir, Path(dataset_dir), split, safe_until)
     metrics = compute_metrics(preds, threshold)
+    metrics["ci95"] = bootstrap_intervals(preds, threshold)
     falls = per_fall(preds, threshold)
     factors = sorted({f for p in preds for f in p.factors})
     per_factor = {}
@@ -191,6 +192,7 @@ def eval_predictor(run_dir: Path, dataset_dir: Path, split: str = "val", thresho
             "detected_before_0_1s_share": "falls with lead time >= 0.1 s / all falls",
             "missed_share": "falls without any alarm at t <= T / all falls",
             "early_alarm_share": "falls whose first alarm is on a stable step / all falls",
+            "ci95": "95% percentile bootstrap intervals, 1000 resamples of the evaluated episodes",
         },
         "lead_time_distribution": lead_time_distribution([f["lead_time_s"] for f in falls]),
         "per_factor": per_factor,

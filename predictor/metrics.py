@@ -80,6 +80,40 @@ def compute_metrics(preds: list[EpisodePrediction], threshold: float) -> dict:
     }
 
 
+def bootstrap_intervals(preds: list[EpisodePrediction], threshold: float, resamples: int = 1000,
+                        seed: int = 0, level: float = 0.95) -> dict[str, list[float] | None]:
+    """Percentile bootstrap intervals over episodes (resampled with replacement, `resamples`
+    times) of FAR, mean lead time, detected-before-0.1-s share and missed share."""
+    n_stable = np.array([int(p.stable.sum()) for p in preds], dtype=np.float64)
+    n_false = np.array([int(((p.fall_prob >= threshold) & p.stable).sum()) for p in preds], dtype=np.float64)
+    is_fall = np.array([p.impact_time_s is not None for p in preds], dtype=np.float64)
+    lead = np.full(len(preds), np.nan)                    # per detected fall: T - first alarm
+    for i, p in enumerate(preds):
+        k = first_alarm(p, threshold) if p.impact_time_s is not None else None
+        if k is not None:
+            lead[i] = p.impact_time_s - p.times_s[k]
+    detected = np.isfinite(lead).astype(np.float64)
+    early_enough = (np.nan_to_num(lead, nan=-1.0) >= MIN_LEAD_S - TOLERANCE_S).astype(np.float64)
+    rng = np.random.default_rng([seed, 0xB007])
+    draws = rng.integers(0, len(preds), size=(resamples, len(preds)))
+    counts = np.stack([np.bincount(row, minlength=len(preds)) for row in draws]).astype(np.float64)  # [R, N]
+    n_falls = counts @ is_fall
+    n_detected = counts @ detected
+    with np.errstate(invalid="ignore", divide="ignore"):
+        samples = {
+            "far": (counts @ n_false) / (counts @ n_stable),
+            "lead_time_mean_s": (counts @ np.nan_to_num(lead)) / n_detected,
+            "detected_before_0_1s_share": (counts @ early_enough) / n_falls,
+            "missed_share": (n_falls - n_detected) / n_falls,
+        }
+    tail = 100 * (1 - level) / 2
+    out = {}
+    for name, values in samples.items():
+        values = values[np.isfinite(values)]
+        out[name] = [float(np.percentile(values, tail)), float(np.percentile(values, 100 - tail))] if values.size else None
+    return out
+
+
 def calibrated_threshold(preds: list[EpisodePrediction], far_target: float) -> float:
     """The lowest threshold whose FAR on `preds` is <= `far_target` (a fraction): chosen on the
     training split, it is then applied unchanged to held-out episodes."""

@@ -23,7 +23,7 @@ from predictor.data import Normalizer, Sequences, load_sequences, split_episodes
 from predictor.evaluate import DEFAULT_SAFE_UNTIL, eval_predictor, predict
 from falldata.contracts.predictor import stream_onnx
 from predictor.features import feature_spec
-from predictor.metrics import EpisodePrediction, calibrated_threshold, compute_metrics
+from predictor.metrics import EpisodePrediction, bootstrap_intervals, calibrated_threshold, compute_metrics
 from predictor.train import load_run, train_predictor
 
 FPS = 50.0
@@ -253,6 +253,32 @@ def test_calibrated_threshold_meets_the_target_far_on_its_own_predictions():
         # ... and it is the lowest such threshold: one representable step below lets in one more alarm.
         below = compute_metrics(preds, float(np.nextafter(threshold, 0.0)))["far"]
         assert below > target and below - far == pytest.approx(1 / n_stable)
+
+
+@pytest.mark.unit
+def test_bootstrap_intervals_bracket_the_point_estimates_and_shrink_with_more_episodes():
+    rng = np.random.default_rng(1)
+
+    def episodes(n):
+        out = []
+        for i in range(n):
+            probs = (rng.uniform(0, 1, 160) > 0.97).astype(float) * 0.9     # ~3% alarms anywhere
+            if i % 3 == 0:
+                probs[135 + i % 10:] = 0.95                                  # falls: alarm 0.1-0.3 s before T
+            out.append(_prediction(probs, 3.0 if i % 3 == 0 else None))
+        return out
+
+    small, large = episodes(60), episodes(960)
+    widths = {}
+    for name, preds in (("small", small), ("large", large)):
+        point = compute_metrics(preds, 0.5)
+        ci = bootstrap_intervals(preds, 0.5, resamples=400)
+        for key in ("far", "lead_time_mean_s", "detected_before_0_1s_share", "missed_share"):
+            low, high = ci[key]
+            assert low <= point[key] <= high, (name, key)
+        widths[name] = ci["far"][1] - ci["far"][0]
+    assert widths["large"] < 0.5 * widths["small"]           # ~1/sqrt(16) as wide
+    assert bootstrap_intervals(small, 0.5, resamples=50, seed=3) == bootstrap_intervals(small, 0.5, resamples=50, seed=3)
 
 
 @pytest.mark.unit
