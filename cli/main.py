@@ -176,12 +176,17 @@ def train_predictor_cmd(
     lr_schedule: str = typer.Option("constant", "--lr-schedule",
                                     help="constant, or cosine (annealed to 0 over all optimizer steps)."),
     hidden_size: int = typer.Option(64, "--hidden-size", help="GRU units (the paper's 64; gru only)."),
+    feature_noise: float = typer.Option(
+        0.0, "--feature-noise", min=0.0, max=100.0,
+        help="Training-time uniform feature noise, K x a robot-like level (q 0.01 rad, dq 0.1 rad/s, "
+             "angular velocity 0.1 rad/s, roll/pitch 0.02 rad); 0 = off, range 0-100."),
 ) -> None:
     """Train the GRU fall predictor (Adam 1e-3, weight decay 1e-4) and export predictor.onnx."""
     from predictor.train import train_predictor
 
     summary = run(train_predictor, dataset, out, labels=labels, arch=arch, mask=mask, epochs=epochs, seed=seed,
-                  batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, hidden_size=hidden_size, log=typer.echo)
+                  batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, hidden_size=hidden_size,
+                  feature_noise=feature_noise, log=typer.echo)
     typer.echo(f"{summary.run_dir}: {summary.arch}, {summary.train_episodes} train / {summary.val_episodes} val "
                f"episodes, val loss {summary.val_loss:.4f}, {summary.sequences_per_s:.0f} sequences/s, "
                f"{summary.elapsed_s:.1f} s")

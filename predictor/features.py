@@ -24,6 +24,13 @@ JOINT_POS = "observation.state"
 JOINT_VEL = "observation.joint_vel"
 COLUMNS = (ROLL_PITCH, ANG_VEL, JOINT_POS, JOINT_VEL)
 
+#: A robot-like sensor noise level per feature group (uniform half-widths, raw units), for
+#: `train-predictor --feature-noise K`: the walking policy's own training noise on the encoders
+#: (q 0.01 rad, dq 0.1 rad/s, holosoma's G1 config) and the sensor-noise factor's IMU terms at
+#: the top of their ranges (angular velocity 0.1 rad/s; projected gravity 0.02, i.e. ~0.02 rad
+#: of roll/pitch). The dataset's feature columns are noise-free, a real robot's are not.
+ROBOT_NOISE_HALF_WIDTH = {ROLL_PITCH: 0.02, ANG_VEL: 0.1, JOINT_POS: 0.01, JOINT_VEL: 0.1}
+
 
 @dataclass(frozen=True)
 class FeatureSpec:
@@ -51,6 +58,10 @@ class FeatureSpec:
         out += [{"name": f"dq.{j}", "column": JOINT_VEL, "element": i, "offset": 0.0, "unit": "rad/s"}
                 for i, j in enumerate(self.joint_names)]
         return out
+
+    def noise_half_width(self, scale: float = 1.0) -> np.ndarray:
+        """[size] float32: `scale` x ROBOT_NOISE_HALF_WIDTH per feature (raw units)."""
+        return np.array([scale * ROBOT_NOISE_HALF_WIDTH[s["column"]] for s in self.sources], dtype=np.float32)
 
     def compute(self, columns: dict[str, np.ndarray]) -> np.ndarray:
         """[n, size] float32 features from the dataset columns (arrays [n, k])."""

@@ -67,6 +67,7 @@ class TrainConfig:
     lr: float = 1e-3
     lr_schedule: str = "constant"      # constant | cosine (to 0 over all optimizer steps)
     hidden_size: int = HIDDEN_SIZE     # GRU units (the paper's 64)
+    feature_noise: float = 0.0         # training-time uniform feature noise, x ROBOT_NOISE_HALF_WIDTH (0 = off)
     weight_decay: float = 1e-4
     val_fraction: float = 0.2
     chunk_steps: int = DEFAULT_CHUNK_STEPS   # padded steps per forward/backward piece (speed only)
@@ -109,9 +110,19 @@ def evaluate_loss(model, seqs: Sequences, y_flat: np.ndarray, batch_size: int, c
     return (total / count, correct / count) if count else (float("nan"), float("nan"))
 
 
+def add_feature_noise(x: torch.Tensor, half_width: np.ndarray, rng: np.random.Generator) -> None:
+    """x [T, b, F] += U(-half_width, +half_width) per step and feature, in place (normalised units)."""
+    noise = rng.uniform(-1.0, 1.0, size=x.shape).astype(np.float32) * half_width.astype(np.float32)
+    x.add_(torch.from_numpy(noise))
+
+
 def fit(model, train: Sequences, y_train: np.ndarray, val: Sequences, y_val: np.ndarray, cfg: TrainConfig,
-        log: Log = None, governor: ThreadGovernor | None = None) -> dict:
-    """Train `model` in place on normalised sequences; returns the loss history."""
+        log: Log = None, governor: ThreadGovernor | None = None, noise_half_width: np.ndarray | None = None) -> dict:
+    """Train `model` in place on normalised sequences; returns the loss history.
+
+    noise_half_width: [F] uniform noise half-widths in normalised units, added to every
+    training chunk (never to the validation loss), or None for no noise.
+    """
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 0xBA7C])
     steps = cfg.epochs * len(batches(len(train), cfg.batch_size, None))
@@ -123,11 +134,13 @@ def fit(model, train: Sequences, y_train: np.ndarray, val: Sequences, y_val: np.
     model.train()
     with keep_freed_memory():
         for epoch in range(cfg.epochs):
-            _epoch(model, optimizer, schedule, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor)
+            _epoch(model, optimizer, schedule, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor,
+                   noise_half_width)
     return history
 
 
-def _epoch(model, optimizer, schedule, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor) -> None:
+def _epoch(model, optimizer, schedule, train, y_train, val, y_val, cfg, rng, epoch, history, log, governor,
+           noise_half_width=None) -> None:
     """One pass over the training set in random batches, then the validation loss."""
     epoch_batches = batches(len(train), cfg.batch_size, rng)
     epoch_total, epoch_count = 0.0, 0
@@ -142,6 +155,8 @@ def _epoch(model, optimizer, schedule, train, y_train, val, y_val, cfg, rng, epo
         threads_used = []
         for piece in pieces:
             piece_started = time.perf_counter()
+            if noise_half_width is not None:
+                add_feature_noise(piece.x, noise_half_width, rng)
             threads_used.append(torch.get_num_threads())
             loss, _, _ = _loss_sum(model, piece)
             (loss / counted).backward()       # accumulates the full-batch mean gradient
@@ -191,10 +206,11 @@ def _plot_curve(history: dict, title: str) -> bytes:
 def train_predictor(dataset_dir: Path, out: Path, labels: str = "default", arch: str = "gru", mask: bool = True,
                     epochs: int = 5, seed: int = 0, batch_size: int = 4096, threads: int | None = None,
                     lr: float = 1e-3, lr_schedule: str = "constant", hidden_size: int = HIDDEN_SIZE,
-                    log: Log = None) -> TrainSummary:
+                    feature_noise: float = 0.0, log: Log = None) -> TrainSummary:
     """Train a fall predictor on DATASET's label set `labels`; write the run to `out`."""
     cfg = TrainConfig(labels=labels, arch=arch, mask=mask, epochs=epochs, seed=seed, batch_size=batch_size,
-                      threads=threads, lr=lr, lr_schedule=lr_schedule, hidden_size=hidden_size)
+                      threads=threads, lr=lr, lr_schedule=lr_schedule, hidden_size=hidden_size,
+                      feature_noise=feature_noise)
     return train_with_config(Path(dataset_dir), Path(out), cfg, log)
 
 
@@ -203,6 +219,8 @@ def train_with_config(dataset_dir: Path, out: Path, cfg: TrainConfig, log: Log =
         raise FalldataError(f"unknown --arch {cfg.arch!r}: choose one of {', '.join(ARCHS)}")
     if cfg.epochs < 1 or cfg.batch_size < 1 or cfg.hidden_size < 1 or not cfg.lr > 0:
         raise FalldataError("--epochs, the batch size, --hidden-size and --lr must be positive")
+    if not 0.0 <= cfg.feature_noise <= 100.0:
+        raise FalldataError(f"--feature-noise must be in [0, 100], got {cfg.feature_noise}")
     if cfg.lr_schedule not in LR_SCHEDULES:
         raise FalldataError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
     started = time.perf_counter()
@@ -236,7 +254,10 @@ def train_with_config(dataset_dir: Path, out: Path, cfg: TrainConfig, log: Log =
         torch.manual_seed(cfg.seed)
         model = build_model(cfg.arch, spec.size, cfg.hidden_size)
         fit_started = time.perf_counter()
-        history = fit(model, train, y_train, val, y_val, cfg, log, governor)
+        # Noise is drawn in raw units (what a sensor adds), then expressed in normalised units.
+        noise = (spec.noise_half_width(cfg.feature_noise) / normalizer.std.astype(np.float32)
+                 if cfg.feature_noise > 0 else None)
+        history = fit(model, train, y_train, val, y_val, cfg, log, governor, noise)
         fit_s = time.perf_counter() - fit_started
         model.eval()
         onnx = onnx_bytes(model, normalizer)

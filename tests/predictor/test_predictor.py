@@ -12,6 +12,7 @@ import shutil
 import numpy as np
 import onnxruntime as ort
 import pytest
+import torch
 
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
@@ -306,6 +307,39 @@ def test_cosine_schedule_and_hidden_size():
     assert model.state_size == 16
     session = ort.InferenceSession(onnx_bytes(model.eval(), Normalizer(np.zeros(63), np.ones(63))))
     assert session.get_inputs()[1].shape[-1] == 16
+
+
+@pytest.mark.unit
+def test_feature_noise_is_robot_like_uniform_and_training_only():
+    from predictor.features import FeatureSpec
+    from predictor.models import build_model
+    from predictor.train import TrainConfig, add_feature_noise, fit
+
+    spec = FeatureSpec(tuple(f"j{i}" for i in range(29)), tuple(0.0 for _ in range(29)))
+    hw = spec.noise_half_width(2.0)
+    assert hw.shape == (63,)
+    assert list(hw[:5]) == pytest.approx([0.04, 0.04, 0.2, 0.2, 0.2])       # roll/pitch, angular velocity
+    assert hw[5:34] == pytest.approx([0.02] * 29) and hw[34:] == pytest.approx([0.2] * 29)  # q, dq
+    x = torch.zeros((400, 8, 63))
+    add_feature_noise(x, hw, np.random.default_rng(1))
+    spread = x.reshape(-1, 63).numpy()
+    assert (np.abs(spread) <= hw + 1e-7).all()
+    assert np.std(spread, axis=0) == pytest.approx(hw / np.sqrt(3), rel=0.05)   # uniform, not Gaussian
+
+    rng = np.random.default_rng(0)
+    labels = np.tile(np.repeat(np.array([SAFE, AMBIGUOUS, FALLING], np.int8), [60, 20, 20]), 32)
+    train = Sequences(np.arange(32), np.arange(33) * 100, rng.standard_normal((3200, 63), np.float32), labels)
+    features_before = train.features.copy()
+    cfg = TrainConfig(epochs=1, batch_size=16, hidden_size=8)
+    losses = {}
+    for name, noise in (("clean", None), ("noisy", np.full(63, 0.5, np.float32)), ("noisy again", np.full(63, 0.5, np.float32))):
+        torch.manual_seed(0)
+        model = build_model("gru", 63, hidden_size=8)
+        history = fit(model, train, targets(labels, True), train, targets(labels, True), cfg, noise_half_width=noise)
+        losses[name] = (history["step_loss"], history["val_loss"])
+    assert losses["noisy"] == losses["noisy again"]                       # deterministic from the seed
+    assert losses["noisy"][0] != losses["clean"][0]                      # the training batches saw noise
+    np.testing.assert_array_equal(train.features, features_before)       # the stored features did not
 
 
 def test_eval_writes_metrics_with_independent_counts(dataset_dir, gru_run):
