@@ -290,7 +290,12 @@ def sample_init_cmd(
     stage: int = typer.Option(2, "--stage", help="2: unsafe states from the dataset; 1: random near-default poses."),
     threshold: Optional[float] = typer.Option(
         None, "--threshold", help="fall_prob threshold in (0, 1) (default: the run's eval threshold, else 0.5)."),
-    max_per_episode: int = typer.Option(0, "--max-per-episode", help="At most this many states per episode (0: all)."),
+    max_per_episode: int = typer.Option(0, "--max-per-episode", min=0,
+                                        help="At most this many states per episode, spread from the first alarm "
+                                             "to the last pre-impact step (0: all)."),
+    first_alarm: bool = typer.Option(False, "--first-alarm",
+                                     help="One state per fall: the predictor's first alarm, where a robot "
+                                          "switches to protection (the deployment-faithful states)."),
     states: int = typer.Option(4096, "--states", help="Stage 1: number of random states offered."),
     seed: int = typer.Option(0, "--seed", help="Stage 1 sampler seed."),
 ) -> None:
@@ -298,7 +303,7 @@ def sample_init_cmd(
     from falldata.protect.init_states import sample_init
 
     manifest = run(sample_init, dataset, out, predictor, stage, threshold, max_per_episode, states, seed,
-                   progress=sys.stderr.isatty())
+                   progress=sys.stderr.isatty(), first_alarm=first_alarm)
     counts = manifest["counts"]
     rejected = ", ".join(f"{k} {v}" for k, v in counts["rejected"].items())
     typer.echo(f"{out}: offered {counts['offered']}, kept {counts['kept']}, rejected {rejected}")

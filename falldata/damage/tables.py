@@ -87,3 +87,49 @@ def format_table(summaries: Mapping[str, dict]) -> str:
                 cells.append(f"{s[name]['mean']:.4g} ± {s[name]['std']:.3g}")
         lines.append(f"| {method} | {s['n_trials']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+#: Bin edges (s) of the time-to-impact split: states within 2 control steps of the impact,
+#: up to ~3, up to 0.3 s, and earlier (the predictor's first alarms lie ~0.3-0.4 s before).
+TIME_TO_IMPACT_EDGES_S = (0.0, 0.05, 0.15, 0.3, float("inf"))
+#: (trial field, label) of the split table: the columns a protective policy must move.
+SPLIT_COLUMNS = (("max_contact_force_n", "f_contact (N)"), ("max_joint_torque_nm", "tau (N*m)"),
+                 ("max_joint_reaction_force_n", "f_joint (N)"), ("illegal_contact", "N_illegal"))
+
+
+def _bin_label(low: float, high: float) -> str:
+    return f">= {low:g} s" if high == float("inf") else f"{low:g}-{high:g} s"
+
+
+def split_by_time_to_impact(per_controller: Mapping[str, Sequence[Mapping]], time_to_impact_s: np.ndarray,
+                            edges: Sequence[float] = TIME_TO_IMPACT_EDGES_S) -> list[dict]:
+    """Per time-to-impact bin [low, high): its state count and, per controller, the mean of each
+    SPLIT_COLUMNS field over the bin's non-diverged trials. States without a time to impact
+    (Stage I, NaN) fall in no bin."""
+    time_to_impact_s = np.asarray(time_to_impact_s, dtype=np.float64)
+    out = []
+    for low, high in zip(edges[:-1], edges[1:]):
+        members = np.flatnonzero((time_to_impact_s >= low) & (time_to_impact_s < high))
+        row = {"bin": _bin_label(low, high), "low_s": low, "high_s": high, "n_states": int(len(members)),
+               "controllers": {}}
+        for name, trials in per_controller.items():
+            kept = [trials[i] for i in members if not trials[i].get("diverged")]
+            row["controllers"][name] = {"n_trials": len(kept), **{
+                field: (float(np.mean([float(t[field]) for t in kept])) if kept else None)
+                for field, _ in SPLIT_COLUMNS}}
+        out.append(row)
+    return out
+
+
+def format_split_table(split: Sequence[dict]) -> str:
+    """Markdown of split_by_time_to_impact: one row per (bin, controller), means per column."""
+    header = "| time to impact | method | n | " + " | ".join(label for _, label in SPLIT_COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (len(SPLIT_COLUMNS) + 3)]
+    for row in split:
+        for name, values in row["controllers"].items():
+            cells = []
+            for field, _ in SPLIT_COLUMNS:
+                v = values[field]
+                cells.append("" if v is None else (f"{100 * v:.0f}%" if field == "illegal_contact" else f"{v:.4g}"))
+            lines.append(f"| {row['bin']} | {name} | {values['n_trials']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -26,7 +26,8 @@ import pyarrow as pa
 
 from falldata.protect.controllers import check_controller_name, make_controller
 from falldata.protect.rollout import TRIAL_MODEL_FIELDS, ProtectiveTrial, rollout_protective_episodes
-from falldata.damage.tables import TABLE_COLUMNS, format_paired_table, format_table, paired_difference, summarise
+from falldata.damage.tables import (TABLE_COLUMNS, format_paired_table, format_split_table, format_table,
+                                    paired_difference, split_by_time_to_impact, summarise)
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
 from falldata.errors import FalldataError
 from falldata.protect.init_states import open_init_states, state_gain_scales
@@ -143,10 +144,14 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
     if paired:
         table += "\n\nPaired differences (same states; mean [95% bootstrap interval]):\n\n"
         table += format_paired_table(reference, paired)
+    time_to_impact = np.asarray(states.get("time_to_impact_s", np.full(n, np.nan))[:n], dtype=np.float64)
+    split = split_by_time_to_impact(per_controller, time_to_impact) if np.isfinite(time_to_impact).any() else []
+    if split:
+        table += "\n\nBy time to impact of the state (means over the bin's trials):\n\n" + format_split_table(split)
     atomic_write_bytes(out_dir / "trials.parquet", _trials_parquet(per_controller))
     atomic_write_bytes(out_dir / "damage.md", (table + "\n").encode())
     atomic_write_json(out_dir / "damage.json", {"n_states": n, "controllers": summaries, "reference": reference,
-                                                "paired_vs_reference": paired})
+                                                "paired_vs_reference": paired, "by_time_to_impact": split})
     return {"table": table, "summaries": summaries, "paired": paired, "n_states": n, "out_dir": str(out_dir)}
 
 

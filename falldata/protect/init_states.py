@@ -163,6 +163,12 @@ def stage_two_candidates(dataset, robot: RobotModel, predictor: StreamingPredict
 CHECKED_ON_RESIM = ["timestamp", *RECORDED_FRAME_COLUMNS]
 
 
+def pick_name(max_per_episode: int) -> str:
+    """How stage 2 picks its states: `first-alarm`, `spread-N` (N spread from the first alarm
+    to the last pre-impact step) or `all` unsafe pre-impact steps."""
+    return {0: "all", 1: "first-alarm"}.get(max_per_episode, f"spread-{max_per_episode}")
+
+
 def _unsafe_steps(row: dict, frames: dict, prob: np.ndarray, threshold: float, max_per_episode: int) -> list[int]:
     """One falling episode's candidate steps: its pre-impact steps with fall_prob >= threshold."""
     impact_step = int(np.floor(row["impact_time_s"] / CONTROL_DT_S + 1e-9))
@@ -272,10 +278,22 @@ def sample_init(
     seed: int = 0,
     validity: ValidityConfig = ValidityConfig(),
     progress: bool = False,
+    first_alarm: bool = False,
 ) -> dict:
-    """Write an init-state set to `out_dir`; returns its manifest (with the counts)."""
+    """Write an init-state set to `out_dir`; returns its manifest (with the counts).
+
+    first_alarm: keep only each fall's first alarm, the step at which a robot running the
+    predictor switches to protection (the deployment-faithful state; = max_per_episode 1).
+    """
     if stage not in (1, 2):
         raise FalldataError(f"--stage must be 1 or 2, got {stage}")
+    if max_per_episode < 0:
+        raise FalldataError(f"--max-per-episode must be >= 0, got {max_per_episode}")
+    if first_alarm:
+        if stage != 2 or max_per_episode > 1:
+            raise FalldataError("--first-alarm is a stage-2 pick of one state per fall; "
+                                "it cannot be combined with --stage 1 or --max-per-episode > 1")
+        max_per_episode = 1
     if threshold is not None and not 0.0 < threshold < 1.0:
         raise FalldataError(f"--threshold must be in (0, 1), got {threshold}")
     out_dir = Path(out_dir)
@@ -300,7 +318,7 @@ def sample_init(
                                         max_per_episode, progress=lambda: advance(1))
         source = {"dataset": str(Path(dataset_dir).absolute()), "config_hash": dataset.manifest["config_hash"],
                   "predictor_run": str(Path(predictor_run).absolute()), "threshold": threshold,
-                  "policy": dataset.manifest["policy"]["name"]}
+                  "policy": dataset.manifest["policy"]["name"], "pick": pick_name(max_per_episode)}
     else:
         policy = NominalPolicy("ppo")
         robot = build_robot(policy.contract)

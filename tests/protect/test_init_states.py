@@ -77,6 +77,47 @@ def test_stage_two_states_come_from_unsafe_pre_impact_steps(trained_small, tmp_p
         np.testing.assert_allclose(last[37:66], frames["observation.joint_vel"][k], atol=1e-5)
 
 
+def test_first_alarm_pick_is_each_falls_first_unsafe_step(trained_small, tmp_path):
+    dataset_dir, run = trained_small
+    every = sample_init(dataset_dir, tmp_path / "all", predictor_run=run, stage=2, threshold=0.05)
+    first = sample_init(dataset_dir, tmp_path / "first", predictor_run=run, stage=2, threshold=0.05,
+                        first_alarm=True)
+    assert (every["source"]["pick"], first["source"]["pick"]) == ("all", "first-alarm")
+    all_states, first_states = (open_init_states(tmp_path / d).states() for d in ("all", "first"))
+    # Offered states are every fall's earliest unsafe step (rejections may drop some of them).
+    earliest = {}
+    for e, k in zip(all_states["episode_index"], all_states["frame_index"]):
+        earliest[int(e)] = min(int(k), earliest.get(int(e), 1 << 30))
+    assert len(set(first_states["episode_index"])) == len(first_states["episode_index"])
+    for e, k in zip(first_states["episode_index"], first_states["frame_index"]):
+        if int(e) in earliest:
+            assert int(k) == earliest[int(e)]
+    assert first["counts"]["offered"] <= every["counts"]["offered"]
+    with pytest.raises(FalldataError, match="first-alarm"):
+        sample_init(dataset_dir, tmp_path / "bad", predictor_run=run, first_alarm=True, max_per_episode=3)
+
+
+@pytest.mark.unit
+def test_split_by_time_to_impact_bins_and_means():
+    from falldata.damage.tables import format_split_table, split_by_time_to_impact
+
+    tti = np.array([0.01, 0.04, 0.10, 0.20, 0.50, np.nan])
+    trial = lambda f, diverged=False: {"max_contact_force_n": f, "max_joint_torque_nm": 2 * f,  # noqa: E731
+                                       "max_joint_reaction_force_n": 3 * f, "illegal_contact": f > 2,
+                                       "diverged": diverged}
+    per_controller = {"damping": [trial(1), trial(3), trial(5), trial(7), trial(9), trial(11)],
+                      "policy": [trial(2), trial(2, diverged=True), trial(4), trial(6), trial(8), trial(10)]}
+    split = split_by_time_to_impact(per_controller, tti)
+    assert [row["bin"] for row in split] == ["0-0.05 s", "0.05-0.15 s", "0.15-0.3 s", ">= 0.3 s"]
+    assert [row["n_states"] for row in split] == [2, 1, 1, 1]            # NaN (Stage I) in no bin
+    first = split[0]["controllers"]
+    assert first["damping"]["max_contact_force_n"] == 2.0 and first["damping"]["illegal_contact"] == 0.5
+    assert first["policy"]["n_trials"] == 1 and first["policy"]["max_joint_torque_nm"] == 4.0  # diverged left out
+    assert split[3]["controllers"]["damping"]["max_joint_reaction_force_n"] == 27.0
+    table = format_split_table(split)
+    assert table.count("\n") == 2 + 4 * 2 - 1 and "| >= 0.3 s | policy | 1 | 8 | 16 | 24 | 100% |" in table
+
+
 def test_restored_stage_two_state_continues_the_recording(trained_small, robot):
     dataset = open_dataset(trained_small[0])
     episodes = dataset.episodes()
@@ -124,6 +165,9 @@ def test_eval_damage_rows_and_bad_input(trained_small, tmp_path):
     assert delta["mean"] == pytest.approx(float((by["damping"] - by["nominal"]).mean()))
     assert delta["ci95"][0] <= delta["mean"] <= delta["ci95"][1]
     assert "Paired differences" in (init / "eval" / "damage.md").read_text()
+    assert "By time to impact" in (init / "eval" / "damage.md").read_text()
+    split = json.loads((init / "eval" / "damage.json").read_text())["by_time_to_impact"]
+    assert sum(row["n_states"] for row in split) == n                   # every Stage II state has a bin
     # J in both forms: per trial, in the summaries and in the paired differences.
     assert (trials["max_step_ground_impulse_ns"] > 0).all()
     assert (trials["cumulative_ground_impulse_ns"] > trials["max_step_ground_impulse_ns"]).all()
