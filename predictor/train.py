@@ -112,7 +112,10 @@ def evaluate_loss(model, seqs: Sequences, y_flat: np.ndarray, batch_size: int, c
 
 def add_feature_noise(x: torch.Tensor, half_width: np.ndarray, rng: np.random.Generator) -> None:
     """x [T, b, F] += U(-half_width, +half_width) per step and feature, in place (normalised units)."""
-    noise = rng.uniform(-1.0, 1.0, size=x.shape).astype(np.float32) * half_width.astype(np.float32)
+    noise = rng.random(x.shape, dtype=np.float32)          # float32 draws: no full-size float64 temporary
+    noise *= 2.0
+    noise -= 1.0
+    noise *= half_width.astype(np.float32)
     x.add_(torch.from_numpy(noise))
 
 
