@@ -3,15 +3,17 @@
 # predictor on the paper's 65,536 / 16,384 split, at t2 = T-0.1 s and T-0.2 s, with the
 # paper's defaults and the tuned recipe.
 #
-#   scripts/paper_scale.sh OUT_DIR [STEP...]      steps: generate label train eval (default: all)
+#   scripts/paper_scale.sh OUT_DIR [STEP...]   steps: generate label train eval heldout ablate (default: all)
 #
 # Every step can be run again: `generate` resumes after the last complete shard (interrupt it
 # whenever), `label` rewrites its label sets, a training run rewrites its run directory.
-# On 2 cores: generate ~1 h, each training run 5-15 min.
+# On 2 cores: generate ~1-1.3 h, each training run 5-10 min, the ablation (7 runs) ~45 min.
+# `heldout` generates 4,096 episodes with a seed never used in development (20261217) and
+# evaluates the tuned T-0.1 run there, at 0.5 and at its training-split-calibrated threshold.
 set -euo pipefail
-OUT=${1:?usage: scripts/paper_scale.sh OUT_DIR [generate] [label] [train] [eval]}
+OUT=${1:?usage: scripts/paper_scale.sh OUT_DIR [generate] [label] [train] [eval] [heldout] [ablate]}
 shift
-STEPS=${*:-generate label train eval}
+STEPS=${*:-generate label train eval heldout ablate}
 FD=${FALLDATA:-.venv/bin/falldata}
 DS=$OUT/dataset
 # The tuned recipe: the 4,096-episode study's (batch 256 x 20 epochs, ~250 optimizer steps)
@@ -42,3 +44,18 @@ for labels in default t2_0.2; do
     "$FD" eval-predictor "$OUT/tuned_$labels" "$DS" --target-far 0.04 --out "$OUT/tuned_$labels/eval_far0.04"
   fi
 done
+if has heldout; then
+  FRESH=$OUT/fresh_20261217
+  "$FD" generate "$FRESH" --episodes 4096 --seed 20261217 --record lean
+  "$FD" label "$FRESH"
+  threshold=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['threshold'])" \
+              "$OUT/tuned_default/eval_far0.04/metrics.json")
+  "$FD" eval-predictor "$OUT/tuned_default" "$FRESH" --split all --out "$OUT/heldout/tuned_default"
+  "$FD" eval-predictor "$OUT/tuned_default" "$FRESH" --split all --threshold "$threshold" \
+      --out "$OUT/heldout/tuned_default_far0.04"
+fi
+if has ablate; then
+  # The paper's seven rows, each with the paper's defaults (4096 x 5 epochs); its masked GRU
+  # T-0.1 / T-0.2 rows are the same runs as paper_default / paper_t2_0.2.
+  "$FD" ablate-predictor "$DS" --out "$OUT/ablation"
+fi
