@@ -40,8 +40,10 @@ for labels in default t2_0.2; do
     for run in paper tuned; do
       "$FD" eval-predictor "$OUT/${run}_$labels" "$DS"                          # validation split
     done
-    # The paper's FAR, with the threshold chosen on the training split.
-    "$FD" eval-predictor "$OUT/tuned_$labels" "$DS" --target-far 0.04 --out "$OUT/tuned_$labels/eval_far0.04"
+    # The paper's FAR of that row (0.04% at T-0.1 s, 0.06% at T-0.2 s), with the threshold
+    # chosen on the training split.
+    far=$([[ $labels == default ]] && echo 0.04 || echo 0.06)
+    "$FD" eval-predictor "$OUT/tuned_$labels" "$DS" --target-far "$far" --out "$OUT/tuned_$labels/eval_far$far"
   fi
 done
 if has heldout; then
