@@ -43,7 +43,9 @@ def print_summary(summary, header: str = "dataset") -> None:
         + f"), falls {summary.falls} "
         f"({100 * summary.falls / max(summary.episodes, 1):.0f}%), invalid {summary.invalid}, frames {summary.frames}\n"
         f"  {spread}\n"
-        f"  throughput {summary.episodes_per_s:.2f} episodes/s over {summary.elapsed_s:.1f} s"
+        + (f"  throughput {summary.episodes_per_s:.2f} episodes/s over {summary.elapsed_s:.1f} s"
+           if summary.new_episodes or getattr(summary, "resimulated_episodes", 0)
+           else f"  already complete: nothing simulated ({summary.elapsed_s:.1f} s)")
     )
 
 

@@ -141,3 +141,17 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
     assert (out / "init_states" / "eval" / "damage.md").exists()
     assert list((out / "dataset" / "mcap").glob("*.mcap"))
     assert (out / "closed_loop" / "protect_summary.json").exists()
+
+
+@pytest.mark.unit
+def test_generate_summary_of_a_complete_dataset_says_so(capsys):
+    from types import SimpleNamespace
+
+    from cli.common import print_summary
+
+    summary = dict(out_dir="ds", episodes=32, falls=12, invalid=0, frames=8000, impact_times_s=[3.0, 3.5],
+                   resimulated_episodes=0, episodes_per_s=0.0, elapsed_s=2.1)
+    print_summary(SimpleNamespace(**summary, new_episodes=0))
+    assert "already complete: nothing simulated (2.1 s)" in capsys.readouterr().out
+    print_summary(SimpleNamespace(**{**summary, "episodes_per_s": 9.5}, new_episodes=16))
+    assert "throughput 9.50 episodes/s over 2.1 s" in capsys.readouterr().out
