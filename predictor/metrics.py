@@ -57,9 +57,16 @@ def per_fall(preds: list[EpisodePrediction], threshold: float) -> list[dict]:
     return rows
 
 
+def stable_counts(preds: list[EpisodePrediction], threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per episode: (stable steps, alarms on stable steps), int64 [N] each."""
+    n_stable = np.array([int(p.stable.sum()) for p in preds], dtype=np.int64)
+    n_false = np.array([int(((p.fall_prob >= threshold) & p.stable).sum()) for p in preds], dtype=np.int64)
+    return n_stable, n_false
+
+
 def compute_metrics(preds: list[EpisodePrediction], threshold: float) -> dict:
-    n_stable = int(sum(int(p.stable.sum()) for p in preds))
-    n_false = int(sum(int(((p.fall_prob >= threshold) & p.stable).sum()) for p in preds))
+    stable, false = stable_counts(preds, threshold)
+    n_stable, n_false = int(stable.sum()), int(false.sum())
     falls = per_fall(preds, threshold)
     detected = np.asarray([f["lead_time_s"] for f in falls if f["lead_time_s"] is not None], dtype=np.float64)
     n_falls = len(falls)
@@ -84,14 +91,10 @@ def bootstrap_intervals(preds: list[EpisodePrediction], threshold: float, resamp
                         seed: int = 0, level: float = 0.95) -> dict[str, list[float] | None]:
     """Percentile bootstrap intervals over episodes (resampled with replacement, `resamples`
     times) of FAR, mean lead time, detected-before-0.1-s share and missed share."""
-    n_stable = np.array([int(p.stable.sum()) for p in preds], dtype=np.float64)
-    n_false = np.array([int(((p.fall_prob >= threshold) & p.stable).sum()) for p in preds], dtype=np.float64)
+    n_stable, n_false = (c.astype(np.float64) for c in stable_counts(preds, threshold))
     is_fall = np.array([p.impact_time_s is not None for p in preds], dtype=np.float64)
-    lead = np.full(len(preds), np.nan)                    # per detected fall: T - first alarm
-    for i, p in enumerate(preds):
-        k = first_alarm(p, threshold) if p.impact_time_s is not None else None
-        if k is not None:
-            lead[i] = p.impact_time_s - p.times_s[k]
+    lead = np.full(len(preds), np.nan)                    # per detected fall: T - first alarm, as per_fall
+    lead[is_fall > 0] = [np.nan if f["lead_time_s"] is None else f["lead_time_s"] for f in per_fall(preds, threshold)]
     detected = np.isfinite(lead).astype(np.float64)
     early_enough = (np.nan_to_num(lead, nan=-1.0) >= MIN_LEAD_S - TOLERANCE_S).astype(np.float64)
     rng = np.random.default_rng([seed, 0xB007])
