@@ -309,6 +309,26 @@ def sample_init_cmd(
     typer.echo(f"{out}: offered {counts['offered']}, kept {counts['kept']}, rejected {rejected}")
 
 
+@app.command("split-init")
+def split_init_cmd(
+    init_dir: Path = typer.Argument(..., help="Init-state set (falldata sample-init)."),
+    train_out: Path = typer.Option(..., "--train", help="New directory: the states the policy trains on."),
+    select_out: Path = typer.Option(..., "--select", help="New directory: the states that choose settings and checkpoints."),
+    fraction: float = typer.Option(0.2, "--fraction", min=0.01, max=0.99, help="Share of episodes for --select."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the episode permutation."),
+) -> None:
+    """Split a training dataset's init states by episode into a training and a selection set.
+
+    Every state of an episode lands on one side. Report on states of a dataset generated with
+    another seed (README, "Protective policy: the held-out protocol"), not on --select.
+    """
+    from policy.init_sets import split_init_states
+
+    counts = run(split_init_states, init_dir, train_out, select_out, fraction, seed)
+    typer.echo(f"{train_out}: {counts['train']['states']} states of {counts['train']['episodes']} episodes; "
+               f"{select_out}: {counts['held_out']['states']} states of {counts['held_out']['episodes']} episodes")
+
+
 @app.command("eval-damage")
 def eval_damage_cmd(
     init_dir: Path = typer.Argument(..., help="Init-state set (falldata sample-init)."),

@@ -4,7 +4,8 @@ Stage I (`stage=1`): capsule model, Stage I init states sampled in memory. Stage
 (`stage=2`): full mesh model, an init-state set (`init_dir`, the training split). `resume`
 takes a checkpoint (model_*.pt, e.g. Stage I's last) to continue from. The run folder
 holds rsl_rl's TensorBoard events and checkpoints (model_<it>.pt), `config.json` and
-`policy.onnx` (falldata.contracts.protective contract, see policy/export.py).
+`policy.onnx` (falldata.contracts.protective contract, see policy/export.py), plus the actor
+after every save interval in `curve/policy_<env steps>.onnx` (env steps of this run).
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ from policy.config import EnvConfig, PPOConfig
 from policy.env import make_env
 from policy.export import export_actor
 from policy.parallel import ProcessFallEnv
+
+#: RUN_DIR/CURVE_DIR/policy_<env steps, 10 digits>.onnx: the actor after every save interval.
+CURVE_DIR = "curve"
 
 
 def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, resume: Path | None = None,
@@ -58,12 +62,18 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
     (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=str))
     start = time.time()
     done_iterations = 0
-    chunk = iterations if max_minutes is None else max(1, min(iterations, ppo.save_interval))
-    while done_iterations < iterations:      # rsl_rl's learn() in chunks, to honour max_minutes
+    chunk = max(1, min(iterations, ppo.save_interval))
+    while done_iterations < iterations:      # rsl_rl's learn() in chunks: max_minutes, and one ONNX per chunk
         n = min(chunk, iterations - done_iterations)
         runner.learn(n)
         runner.current_learning_iteration += 1
         done_iterations += n
+        # The actor after every chunk, for a learning curve (falldata eval-damage on held-out states
+        # against env steps) without keeping an env around to export checkpoints later.
+        steps = done_iterations * config.episode_steps * num_envs
+        export_actor(runner.alg.get_policy(), env, out_dir / CURVE_DIR / f"policy_{steps:010d}.onnx",
+                     training={"stage": stage, "resume": info["resume"], "iterations_done": done_iterations,
+                               "env_steps": steps, "wall_s": time.time() - start})
         if max_minutes is not None and (time.time() - start) / 60 >= max_minutes:
             break
     wall = time.time() - start

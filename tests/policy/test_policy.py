@@ -318,6 +318,10 @@ def test_train_policy_cli_exports_the_gains_it_trained_with(capsule_robot, tmp_p
     np.testing.assert_allclose(meta["kd"], np.where(legs, 5.0, nominal_kd))
     np.testing.assert_allclose(meta["kp"], nominal_gains(capsule_robot)[0])
     assert json.loads((out / "config.json").read_text())["env"]["leg_waist_kd_nms_per_rad"] == 5.0
+    curve = sorted((out / "curve").glob("*.onnx"))            # 1 iteration x 40 steps x 2 envs
+    assert [p.name for p in curve] == ["policy_0000000080.onnx"]
+    curve_meta = {p.key: json.loads(p.value) for p in onnx.load(str(curve[0])).metadata_props}
+    assert curve_meta["training"]["env_steps"] == 80 and curve_meta["kd"] == meta["kd"]
     bad = CliRunner().invoke(app, ["train-policy", "--out", str(tmp_path / "bad"), "--leg-waist-kd", "-1"])
     assert bad.exit_code != 0 and not (tmp_path / "bad").exists()
 
