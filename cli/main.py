@@ -8,6 +8,7 @@ shared helpers are in cli.common, the `demo` pipeline in cli.demo.
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 import os
 import sys
 from pathlib import Path
@@ -399,13 +400,30 @@ def train_policy_cmd(
         ENV.leg_waist_kd_nms_per_rad, "--leg-waist-kd", min=0.0,
         help="PD damping kd of the 15 leg and waist joints while the policy acts (N*m*s/rad; 10 = damping "
              "mode's). Every other gain stays the nominal walking policy's; the ONNX carries them all."),
+    reward_weight: list[str] = typer.Option(
+        [], "--reward-weight",
+        help="NAME=W: replace one reward term's weight (<= 0; repeat for several). Terms and defaults: "
+             + ", ".join(f"{k}={v:g}" for k, v in asdict(ENV.reward.weights).items()) + "."),
 ) -> None:
     """Train the protective policy with PPO (rsl_rl, asymmetric actor-critic) and export its ONNX actor."""
+    from dataclasses import replace
+
+    from policy.config import reward_weights
     from policy.train import train_policy
 
+    overrides = {}
+    for item in reward_weight:
+        name, sep, value = item.partition("=")
+        try:
+            overrides[name.strip()] = float(value) if sep else math.nan
+        except ValueError:
+            fail(f"--reward-weight wants NAME=NUMBER, got {item!r}")
+        if not sep:
+            fail(f"--reward-weight wants NAME=NUMBER, got {item!r}")
+    weights = run(reward_weights, overrides)
+    env_config = EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd, reward=replace(ENV.reward, weights=weights))
     result = run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
-                 num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes,
-                 env_config=EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd))
+                 num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes, env_config=env_config)
     typer.echo(f"{result['run_dir']}: {result['iterations_done']} iterations, {result['env_steps']} env steps in "
                f"{result['wall_s']:.0f} s ({result['env_steps_per_s']:.0f}/s); actor: {result['onnx']}")
 

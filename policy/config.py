@@ -72,6 +72,21 @@ class RewardWeights:
     peak_contact: float = -6.0
 
 
+def reward_weights(overrides: dict[str, float], base: RewardWeights = RewardWeights()) -> RewardWeights:
+    """`base` with the named weights replaced; a weight must be a term's name and <= 0 (a penalty)."""
+    from dataclasses import fields, replace
+
+    from falldata.errors import FalldataError
+
+    names = [f.name for f in fields(RewardWeights)]
+    for name, value in overrides.items():
+        if name not in names:
+            raise FalldataError(f"unknown reward term {name!r}; terms: {', '.join(names)}")
+        if not value <= 0.0:
+            raise FalldataError(f"reward weight {name} must be <= 0 (every term is a penalty), got {value}")
+    return replace(base, **overrides)
+
+
 @dataclass(frozen=True)
 class RewardConfig:
     weights: RewardWeights = field(default_factory=RewardWeights)

@@ -345,3 +345,31 @@ def test_reward_terms_of_a_batch_are_each_envs_terms(boxes):
         np.testing.assert_allclose(batch_impact[k], impact_penalties(one, spec), rtol=1e-12)
         one_c = ControlSample(c.q[k], c.dq[k], c.ddq[k], c.action[k], c.previous_action[k])
         np.testing.assert_allclose(batch_regulation[k], regulation_penalties(one_c, spec), rtol=1e-12)
+
+
+@pytest.mark.unit
+def test_reward_weight_overrides_replace_only_the_named_terms_and_refuse_bad_ones():
+    from falldata.errors import FalldataError
+    from policy.config import RewardWeights, reward_weights
+
+    weights = reward_weights({"torque": -0.5, "joint": -0.25})
+    assert (weights.torque, weights.joint) == (-0.5, -0.25)
+    assert weights.peak_contact == RewardWeights().peak_contact and weights.contact == RewardWeights().contact
+    for bad in ({"torq": -1.0}, {"torque": 0.5}, {"torque": float("nan")}):
+        with pytest.raises(FalldataError):
+            reward_weights(bad)
+
+
+def test_train_policy_cli_takes_reward_weights_into_its_config(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["train-policy", "--out", str(out), "--stage", "1", "--iterations", "1",
+                                      "--envs", "2", "--reward-weight", "torque=-0.5"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "config.json").read_text())["env"]["reward"]["weights"]["torque"] == -0.5
+    for bad in ("torque", "torque=x", "nosuch=-1"):
+        failed = CliRunner().invoke(app, ["train-policy", "--out", str(tmp_path / "bad"), "--reward-weight", bad])
+        assert failed.exit_code != 0 and not (tmp_path / "bad").exists()

@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# The protective-policy study of README "Protective policy: the held-out protocol": data,
+# Stage I -> Stage II training, the learning curve, the held-out tables and RQ3 (FastSAC).
+#
+#   PREDICTOR=RUN [THRESHOLD=P] scripts/protective_policy.sh OUT_DIR [STEP...]
+#   steps: data stage1 stage2 curve heldout rq3 (default: all)
+#
+# PREDICTOR is a fall-predictor run (train-predictor) of the PPO walking policy's data; the
+# README's is the paper-scale tuned T-0.1 run at its training-split-calibrated threshold
+# (THRESHOLD=0.593784749507904, FAR 0.037%). Seeds:
+#   - seed 0: the training dataset (8,192 episodes: the paper-scale dataset's first 8,192).
+#     Its first-alarm states are split by episode 80/20 into the states the policy trains
+#     on and the selection states that choose checkpoints and settings.
+#   - seed 20261218: the held-out dataset (2,048 episodes) that the reported tables come from.
+#     Nothing was chosen on it.
+#   - seed 20261219: the FastSAC dataset of RQ3 (2,048 episodes), with its own predictor.
+# On 2 cores: data ~15 min, stage1 16 min, stage2 STAGE2_MINUTES (default 75), curve ~5 min,
+# heldout ~3 min, rq3 ~20 min.
+set -euo pipefail
+OUT=${1:?usage: PREDICTOR=RUN scripts/protective_policy.sh OUT_DIR [data] [stage1] [stage2] [curve] [heldout] [rq3]}
+shift
+STEPS=${*:-data stage1 stage2 curve heldout rq3}
+FD=${FALLDATA:-.venv/bin/falldata}
+PY=${PYTHON:-.venv/bin/python}
+ENVS=${ENVS:-128}
+THRESHOLD_ARGS=()
+[[ -n "${THRESHOLD:-}" ]] && THRESHOLD_ARGS=(--threshold "$THRESHOLD")
+
+has() { [[ " $STEPS " == *" $1 "* ]]; }
+need_predictor() { : "${PREDICTOR:?set PREDICTOR=RUN_DIR (a predictor of the PPO policy's data)}"; }
+
+if has data; then
+  need_predictor
+  "$FD" generate "$OUT/train_ds" --episodes 8192 --seed 0
+  "$FD" generate "$OUT/heldout_ds" --episodes 2048 --seed 20261218
+  "$FD" sample-init "$OUT/train_ds" --predictor "$PREDICTOR" "${THRESHOLD_ARGS[@]}" --first-alarm --out "$OUT/init_train_first"
+  "$FD" split-init "$OUT/init_train_first" --train "$OUT/init_fit" --select "$OUT/init_select"
+  "$FD" sample-init "$OUT/heldout_ds" --predictor "$PREDICTOR" "${THRESHOLD_ARGS[@]}" --first-alarm --out "$OUT/init_heldout_first"
+  "$FD" sample-init "$OUT/heldout_ds" --predictor "$PREDICTOR" "${THRESHOLD_ARGS[@]}" --max-per-episode 4 --out "$OUT/init_heldout_spread4"
+fi
+if has stage1; then
+  "$FD" train-policy --out "$OUT/runs/s1" --stage 1 --envs "$ENVS" --workers 2 --iterations 2000 --max-minutes 16 --seed 0
+fi
+if has stage2; then
+  "$FD" train-policy --out "$OUT/runs/s2" --stage 2 --init "$OUT/init_fit" --resume "$OUT/runs/s1/final.pt" \
+    --envs "$ENVS" --workers 2 --iterations 5000 --max-minutes "${STAGE2_MINUTES:-75}" --seed 1
+fi
+if has curve; then
+  # Selection states: these choose the checkpoint (the lowest f_contact).
+  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/s1" "$OUT/runs/s2" --out "$OUT/curve_select" --every 2
+fi
+if has heldout; then
+  POLICY=${POLICY:-$OUT/runs/s2/policy.onnx}
+  "$FD" eval-damage "$OUT/init_heldout_first" --controller damping --controller "$POLICY" --out "$OUT/heldout_first"
+  "$FD" eval-damage "$OUT/init_heldout_spread4" --controller damping --controller "$POLICY" --out "$OUT/heldout_spread4"
+  # The held-out curve, reported next to the selection curve (nothing is chosen on it).
+  "$PY" scripts/policy_curve.py "$OUT/init_heldout_first" "$OUT/runs/s1" "$OUT/runs/s2" --out "$OUT/curve_heldout" --every 2
+fi
+if has rq3; then
+  POLICY=${POLICY:-$OUT/runs/s2/policy.onnx}
+  "$FD" generate "$OUT/fastsac_ds" --policy fastsac --episodes 2048 --seed 20261219
+  "$FD" label "$OUT/fastsac_ds"
+  "$FD" train-predictor "$OUT/fastsac_ds" --out "$OUT/fastsac_predictor"
+  "$FD" eval-predictor "$OUT/fastsac_predictor" "$OUT/fastsac_ds"
+  "$FD" sample-init "$OUT/fastsac_ds" --predictor "$OUT/fastsac_predictor" --first-alarm --out "$OUT/init_fastsac_first"
+  "$FD" eval-damage "$OUT/init_fastsac_first" --controller damping --controller "$POLICY" --out "$OUT/fastsac_first"
+fi
