@@ -96,6 +96,10 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
         ax.fill_between(steps, lo, hi, alpha=0.25)
         ax.plot(steps, mean, marker="o", ms=3)
         ax.axhline(0.0, color="k", lw=0.8)
+        for prev, row in zip(rows, rows[1:]):           # where a run resumed from the one before
+            if row["run"] != prev["run"]:
+                ax.axvline(prev["env_steps"] / 1e6, color="grey", ls="--", lw=0.8)
+                ax.text(prev["env_steps"] / 1e6, ax.get_ylim()[1], f" {row['run']}", va="top", fontsize=7)
         ax.set_xlabel("env steps (millions)")
         ax.set_ylabel("policy - damping (pp)" if column == "illegal_contact" else "policy - damping (% of damping)")
         ax.set_title(labels[column])
