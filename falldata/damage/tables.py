@@ -133,3 +133,33 @@ def format_split_table(split: Sequence[dict]) -> str:
                 cells.append("" if v is None else (f"{100 * v:.0f}%" if field == "illegal_contact" else f"{v:.4g}"))
             lines.append(f"| {row['bin']} | {name} | {values['n_trials']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+#: (trial field naming where a peak was, label) of the peak-location table.
+PEAK_LOCATION_COLUMNS = (("tau_joint", "tau at"), ("f_contact_link", "f_contact on"))
+
+
+def peak_locations(per_controller: Mapping[str, Sequence[Mapping]], top: int = 3) -> dict:
+    """Per controller and PEAK_LOCATION_COLUMNS field: its `top` most frequent values over the
+    non-diverged trials, each as (name, share of trials). Where tau and f_contact peak says
+    what a controller changed: which joint takes the load, which link lands first and hardest."""
+    out: dict = {}
+    for name, trials in per_controller.items():
+        kept = [t for t in trials if not t.get("diverged")]
+        out[name] = {}
+        for field, _ in PEAK_LOCATION_COLUMNS:
+            values, counts = np.unique([str(t[field]) for t in kept], return_counts=True)
+            order = np.argsort(-counts, kind="stable")[:top]
+            out[name][field] = [(str(values[i]), float(counts[i] / len(kept))) for i in order]
+    return out
+
+
+def format_peak_locations(locations: Mapping[str, dict]) -> str:
+    """Markdown of peak_locations: one row per controller, 'name share' cells."""
+    header = "| method | " + " | ".join(label for _, label in PEAK_LOCATION_COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (len(PEAK_LOCATION_COLUMNS) + 1)]
+    for name, fields_ in locations.items():
+        cells = [", ".join(f"{where} {100 * share:.0f}%" for where, share in fields_[field])
+                 for field, _ in PEAK_LOCATION_COLUMNS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

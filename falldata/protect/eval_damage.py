@@ -6,7 +6,8 @@ state of an episode with dynamics mismatch keeps it: the controller's gains are 
 by the state's stiffness/damping scales (falldata.protect.init_states.state_gain_scales).
 Trials run in worker processes (each builds the robot once), TRIALS_PER_TASK at a time in
 lockstep on one model with each trial's own edited fields (falldata.protect.rollout); results are the paper's
-table, one row per controller, as Markdown and JSON, every trial in `trials.parquet`, and,
+table, one row per controller, as Markdown and JSON, every trial in `trials.parquet` (with the
+joint where its tau peaked and the link where its f_contact did), and,
 with two or more controllers, each one's paired difference to the first (same states,
 95% bootstrap interval).
 """
@@ -26,8 +27,10 @@ import pyarrow as pa
 
 from falldata.protect.controllers import check_controller_name, make_controller
 from falldata.protect.rollout import TRIAL_MODEL_FIELDS, ProtectiveTrial, rollout_protective_episodes
-from falldata.damage.tables import (TABLE_COLUMNS, format_paired_table, format_split_table, format_table,
-                                    paired_difference, split_by_time_to_impact, summarise)
+from falldata.damage.metrics import DamageLayout
+from falldata.damage.tables import (TABLE_COLUMNS, format_paired_table, format_peak_locations, format_split_table,
+                                    format_table, paired_difference, peak_locations, split_by_time_to_impact,
+                                    summarise)
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
 from falldata.errors import FalldataError
 from falldata.protect.init_states import open_init_states, state_gain_scales
@@ -86,7 +89,10 @@ def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
         trials.append(ProtectiveTrial(base, data, _controller(controller_name, k, nominal_input), row["gain_scale"],
                                       fields))
     metrics = rollout_protective_episodes(robot, trials)
-    return [{key: v for key, v in asdict(m).items() if np.isscalar(v)} for m in metrics]
+    layout = _WORKER.setdefault("layout", DamageLayout.from_robot(robot))
+    return [{**{key: v for key, v in asdict(m).items() if np.isscalar(v)},
+             "tau_joint": robot.joint_names[int(np.argmax(m.joint_torque_peak_nm))],
+             "f_contact_link": layout.link_names[int(np.argmax(m.contact_force_peak_n))]} for m in metrics]
 
 
 def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = None, limit: int | None = None,
@@ -148,10 +154,14 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
     split = split_by_time_to_impact(per_controller, time_to_impact) if np.isfinite(time_to_impact).any() else []
     if split:
         table += "\n\nBy time to impact of the state (means over the bin's trials):\n\n" + format_split_table(split)
+    locations = peak_locations(per_controller)
+    table += ("\n\nWhere the peaks are (most frequent joint of tau and link of f_contact, share of trials):\n\n"
+              + format_peak_locations(locations))
     atomic_write_bytes(out_dir / "trials.parquet", _trials_parquet(per_controller))
     atomic_write_bytes(out_dir / "damage.md", (table + "\n").encode())
     atomic_write_json(out_dir / "damage.json", {"n_states": n, "controllers": summaries, "reference": reference,
-                                                "paired_vs_reference": paired, "by_time_to_impact": split})
+                                                "paired_vs_reference": paired, "by_time_to_impact": split,
+                                                "peak_locations": locations})
     return {"table": table, "summaries": summaries, "paired": paired, "n_states": n, "out_dir": str(out_dir)}
 
 

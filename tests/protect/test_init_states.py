@@ -10,7 +10,7 @@ import numpy as np
 import polars as pl
 import pytest
 
-from falldata.damage.metrics import adjacent_bodies
+from falldata.damage.metrics import DamageLayout, adjacent_bodies
 from falldata.dataset.reader import open_dataset
 from falldata.errors import FalldataError
 from falldata.protect.eval_damage import eval_damage
@@ -118,6 +118,25 @@ def test_split_by_time_to_impact_bins_and_means():
     assert table.count("\n") == 2 + 4 * 2 - 1 and "| >= 0.3 s | policy | 1 | 8 | 16 | 24 | 100% |" in table
 
 
+@pytest.mark.unit
+def test_peak_locations_count_the_most_frequent_joint_and_link_per_controller():
+    from falldata.damage.tables import format_peak_locations, peak_locations
+
+    trial = lambda joint, link, diverged=False: {"tau_joint": joint, "f_contact_link": link,  # noqa: E731
+                                                 "diverged": diverged}
+    per_controller = {
+        "damping": [trial("waist_pitch", "torso"), trial("waist_pitch", "torso"), trial("hip", "knee"),
+                    trial("knee", "knee")],
+        "policy": [trial("hip", "shoulder"), trial("hip", "shoulder", diverged=True), trial("waist_roll", "torso")],
+    }
+    locations = peak_locations(per_controller, top=2)
+    assert locations["damping"]["tau_joint"] == [("waist_pitch", 0.5), ("hip", 0.25)]
+    assert locations["damping"]["f_contact_link"] == [("knee", 0.5), ("torso", 0.5)]
+    assert locations["policy"]["tau_joint"] == [("hip", 0.5), ("waist_roll", 0.5)]   # the diverged trial left out
+    table = format_peak_locations(locations)
+    assert "| damping | waist_pitch 50%, hip 25% | knee 50%, torso 50% |" in table
+
+
 def test_restored_stage_two_state_continues_the_recording(trained_small, robot):
     dataset = open_dataset(trained_small[0])
     episodes = dataset.episodes()
@@ -142,7 +161,7 @@ def test_restored_stage_two_state_continues_the_recording(trained_small, robot):
     np.testing.assert_array_equal(nxt, frames["physics_state"][k + 1])
 
 
-def test_eval_damage_rows_and_bad_input(trained_small, tmp_path):
+def test_eval_damage_rows_and_bad_input(trained_small, robot, tmp_path):
     dataset_dir, run = trained_small
     init = tmp_path / "s2"
     sample_init(dataset_dir, init, predictor_run=run, stage=2, threshold=0.05, max_per_episode=2)
@@ -166,6 +185,11 @@ def test_eval_damage_rows_and_bad_input(trained_small, tmp_path):
     assert delta["ci95"][0] <= delta["mean"] <= delta["ci95"][1]
     assert "Paired differences" in (init / "eval" / "damage.md").read_text()
     assert "By time to impact" in (init / "eval" / "damage.md").read_text()
+    # Where each trial's peaks were: a joint of the robot, a link of the damage layout.
+    layout = DamageLayout.from_robot(robot)
+    assert set(trials["tau_joint"]) <= set(robot.joint_names)
+    assert set(trials["f_contact_link"]) <= set(layout.link_names)
+    assert "Where the peaks are" in (init / "eval" / "damage.md").read_text()
     split = json.loads((init / "eval" / "damage.json").read_text())["by_time_to_impact"]
     assert sum(row["n_states"] for row in split) == n                   # every Stage II state has a bin
     # J in both forms: per trial, in the summaries and in the paired differences.
