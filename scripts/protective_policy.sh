@@ -14,8 +14,8 @@
 #   - seed 20261218: the held-out dataset (2,048 episodes) that the reported tables come from.
 #     Nothing was chosen on it.
 #   - seed 20261219: the FastSAC dataset of RQ3 (2,048 episodes), with its own predictor.
-# On 2 cores: data ~15 min, stage1 16 min, stage2 STAGE2_MINUTES (default 75), curve ~5 min,
-# heldout ~3 min, rq3 ~20 min.
+# On 2 cores: data ~13 min, stage1 16 min, stage2 STAGE2_MINUTES (default 65), curve ~4 min
+# (it also picks the checkpoint: OUT/chosen.onnx), heldout ~8 min, rq3 ~6 min.
 set -euo pipefail
 OUT=${1:?usage: PREDICTOR=RUN scripts/protective_policy.sh OUT_DIR [data] [stage1] [stage2] [curve] [heldout] [rq3]}
 shift
@@ -27,7 +27,7 @@ THRESHOLD_ARGS=()
 [[ -n "${THRESHOLD:-}" ]] && THRESHOLD_ARGS=(--threshold "$THRESHOLD")
 
 has() { [[ " $STEPS " == *" $1 "* ]]; }
-need_predictor() { : "${PREDICTOR:?set PREDICTOR=RUN_DIR (a predictor of the PPO policy's data)}"; }
+need_predictor() { : "${PREDICTOR:?set PREDICTOR=RUN_DIR (a predictor of the PPO walking policy data)}"; }
 
 if has data; then
   need_predictor
@@ -43,25 +43,40 @@ if has stage1; then
 fi
 if has stage2; then
   "$FD" train-policy --out "$OUT/runs/s2" --stage 2 --init "$OUT/init_fit" --resume "$OUT/runs/s1/final.pt" \
-    --envs "$ENVS" --workers 2 --iterations 5000 --max-minutes "${STAGE2_MINUTES:-75}" --seed 1
+    --envs "$ENVS" --workers 2 --iterations 5000 --max-minutes "${STAGE2_MINUTES:-65}" --seed 1 \
+    --reward-weight torque=-0.5 --reward-weight joint=-0.25
 fi
 if has curve; then
-  # Selection states: these choose the checkpoint (the lowest f_contact).
-  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/s1" "$OUT/runs/s2" --out "$OUT/curve_select" --every 2
+  # Selection states: these choose the checkpoint, by a rule fixed before training: the lowest
+  # f_contact among checkpoints with N_illegal <= 10%, else the lowest f_contact.
+  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/s1" "$OUT/runs/s2" --out "$OUT/curve_select" --every 3
+  "$PY" - "$OUT" <<'PYEOF'
+import csv, shutil, sys
+out = sys.argv[1]
+rows = list(csv.DictReader(open(f"{out}/curve_select/curve.csv")))
+legal = [r for r in rows if float(r["illegal_contact"]) <= 0.10]
+pick = min(legal or rows, key=lambda r: float(r["max_contact_force_n"]))
+print("chosen:", pick["onnx"], "at", pick["env_steps"], "env steps; f_contact", pick["max_contact_force_n"],
+      "N_illegal", pick["illegal_contact"])
+shutil.copy(pick["onnx"], f"{out}/chosen.onnx")
+PYEOF
 fi
 if has heldout; then
-  POLICY=${POLICY:-$OUT/runs/s2/policy.onnx}
-  "$FD" eval-damage "$OUT/init_heldout_first" --controller damping --controller "$POLICY" --out "$OUT/heldout_first"
-  "$FD" eval-damage "$OUT/init_heldout_spread4" --controller damping --controller "$POLICY" --out "$OUT/heldout_spread4"
+  POLICY=${POLICY:-$OUT/chosen.onnx}
+  "$FD" eval-damage "$OUT/init_heldout_first" --controller damping --controller "$POLICY" --controller policy/pretrained/policy.onnx --out "$OUT/heldout_first"
+  "$FD" eval-damage "$OUT/init_heldout_spread4" --controller damping --controller "$POLICY" --controller policy/pretrained/policy.onnx --out "$OUT/heldout_spread4"
   # The held-out curve, reported next to the selection curve (nothing is chosen on it).
-  "$PY" scripts/policy_curve.py "$OUT/init_heldout_first" "$OUT/runs/s1" "$OUT/runs/s2" --out "$OUT/curve_heldout" --every 2
+  "$PY" scripts/policy_curve.py "$OUT/init_heldout_first" "$OUT/runs/s1" "$OUT/runs/s2" --out "$OUT/curve_heldout" --every 3
 fi
 if has rq3; then
-  POLICY=${POLICY:-$OUT/runs/s2/policy.onnx}
+  POLICY=${POLICY:-$OUT/chosen.onnx}
   "$FD" generate "$OUT/fastsac_ds" --policy fastsac --episodes 2048 --seed 20261219
   "$FD" label "$OUT/fastsac_ds"
-  "$FD" train-predictor "$OUT/fastsac_ds" --out "$OUT/fastsac_predictor"
-  "$FD" eval-predictor "$OUT/fastsac_predictor" "$OUT/fastsac_ds"
+  # The tuned recipe, calibrated to the paper's FAR on the training split: with the paper's
+  # defaults (batch 4096 x 5 epochs, ~10 optimizer steps on 2,048 episodes) the GRU is still
+  # underfit and alarms while the robot walks (FAR 16.7% at 0.5, README).
+  "$FD" train-predictor "$OUT/fastsac_ds" --out "$OUT/fastsac_predictor" --batch-size 256 --epochs 20 --lr-schedule cosine
+  "$FD" eval-predictor "$OUT/fastsac_predictor" "$OUT/fastsac_ds" --target-far 0.04
   "$FD" sample-init "$OUT/fastsac_ds" --predictor "$OUT/fastsac_predictor" --first-alarm --out "$OUT/init_fastsac_first"
-  "$FD" eval-damage "$OUT/init_fastsac_first" --controller damping --controller "$POLICY" --out "$OUT/fastsac_first"
+  "$FD" eval-damage "$OUT/init_fastsac_first" --controller damping --controller "$POLICY" --controller policy/pretrained/policy.onnx --out "$OUT/fastsac_first"
 fi
