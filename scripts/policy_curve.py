@@ -52,9 +52,13 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=1, help="Evaluate every K-th checkpoint of each run (and its last).")
     parser.add_argument("--limit", type=int, default=None, help="Only the first N states.")
     parser.add_argument("--workers", type=int, default=None)
+    parser.add_argument("--after-steps", type=int, default=0,
+                        help="Only checkpoints past this many cumulative env steps (extend an earlier curve).")
     args = parser.parse_args()
 
-    points = checkpoints(args.runs, max(1, args.every))
+    points = [p for p in checkpoints(args.runs, max(1, args.every)) if p[0] > args.after_steps]
+    if not points:
+        raise SystemExit(f"no checkpoint past {args.after_steps} env steps")
     names = [str(p) for _, _, p in points]
     result = eval_damage(args.init_dir, ["damping", *names], workers=args.workers, limit=args.limit, out_dir=args.out)
     damping = result["summaries"]["damping"]
