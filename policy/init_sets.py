@@ -75,6 +75,9 @@ def split_init_states(init_dir: Path, train_dir: Path, held_out_dir: Path, held_
     """Split by episode_index (every state of an episode lands on one side); returns counts."""
     if not 0.0 < held_out_fraction < 1.0:
         raise FalldataError(f"held-out fraction must be in (0, 1), got {held_out_fraction}")
+    for directory in (train_dir, held_out_dir):     # both checked first: nothing half-written
+        if (Path(directory) / "manifest.json").exists():
+            raise FalldataError(f"{directory} already holds an init-state set")
     init = open_init_states(init_dir)
     import pyarrow as pa
 

@@ -373,3 +373,33 @@ def test_train_policy_cli_takes_reward_weights_into_its_config(tmp_path):
     for bad in ("torque", "torque=x", "nosuch=-1"):
         failed = CliRunner().invoke(app, ["train-policy", "--out", str(tmp_path / "bad"), "--reward-weight", bad])
         assert failed.exit_code != 0 and not (tmp_path / "bad").exists()
+
+
+def test_split_init_cli_puts_each_episode_on_one_side_and_refuses_to_overwrite(trained_small, tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    from falldata.protect.init_states import open_init_states, sample_init
+
+    dataset_dir, run = trained_small
+    init = tmp_path / "s2"
+    sample_init(dataset_dir, init, predictor_run=run, stage=2, threshold=0.05, max_per_episode=3)
+    parent = open_init_states(init).states()
+    args = ["split-init", str(init), "--train", str(tmp_path / "fit"), "--select", str(tmp_path / "select"),
+            "--fraction", "0.3"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    fit, select = (open_init_states(tmp_path / name).states() for name in ("fit", "select"))
+    fit_episodes, select_episodes = set(fit["episode_index"].tolist()), set(select["episode_index"].tolist())
+    assert fit_episodes and select_episodes and not fit_episodes & select_episodes
+    assert len(fit["episode_index"]) + len(select["episode_index"]) == len(parent["episode_index"])
+    n_episodes = len(set(parent["episode_index"].tolist()))
+    assert len(select_episodes) == max(1, round(0.3 * n_episodes))
+    # The selection states are the parent's states of those episodes, bit for bit.
+    mask = np.isin(parent["episode_index"], sorted(select_episodes))
+    np.testing.assert_array_equal(np.stack(select["physics_state"]), np.stack(parent["physics_state"][mask]))
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code != 0 and "already holds" in again.output
+    # Only the selection side exists: refused before the training side is written.
+    half = ["split-init", str(init), "--train", str(tmp_path / "new_fit"), "--select", str(tmp_path / "select")]
+    assert CliRunner().invoke(app, half).exit_code != 0 and not (tmp_path / "new_fit").exists()
