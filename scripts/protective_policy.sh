@@ -3,7 +3,7 @@
 # Stage I -> Stage II training, the learning curve, the held-out tables and RQ3 (FastSAC).
 #
 #   PREDICTOR=RUN [THRESHOLD=P] scripts/protective_policy.sh OUT_DIR [STEP...]
-#   steps: data stage1 stage2 curve heldout rq3 (default: all)
+#   steps: data stage1 stage2 stage2more curve heldout rq3 (default: all)
 #
 # PREDICTOR is a fall-predictor run (train-predictor) of the PPO walking policy's data; the
 # README's is the paper-scale tuned T-0.1 run at its training-split-calibrated threshold
@@ -14,12 +14,13 @@
 #   - seed 20261218: the held-out dataset (2,048 episodes) that the reported tables come from.
 #     Nothing was chosen on it.
 #   - seed 20261219: the FastSAC dataset of RQ3 (2,048 episodes), with its own predictor.
-# On 2 cores: data ~13 min, stage1 16 min, stage2 STAGE2_MINUTES (default 65), curve ~4 min
-# (it also picks the checkpoint: OUT/chosen.onnx), heldout ~8 min, rq3 ~6 min.
+# On 2 cores: data ~13 min, stage1 16 min, stage2 STAGE2_MINUTES (default 65), stage2more
+# (Stage II resumed from stage2's last checkpoint, seed 2) 19 min, curve ~6 min (it also picks
+# the checkpoint: OUT/chosen.onnx), heldout ~8 min, rq3 ~6 min.
 set -euo pipefail
-OUT=${1:?usage: PREDICTOR=RUN scripts/protective_policy.sh OUT_DIR [data] [stage1] [stage2] [curve] [heldout] [rq3]}
+OUT=${1:?usage: PREDICTOR=RUN scripts/protective_policy.sh OUT_DIR [data] [stage1] [stage2] [stage2more] [curve] [heldout] [rq3]}
 shift
-STEPS=${*:-data stage1 stage2 curve heldout rq3}
+STEPS=${*:-data stage1 stage2 stage2more curve heldout rq3}
 FD=${FALLDATA:-.venv/bin/falldata}
 PY=${PYTHON:-.venv/bin/python}
 ENVS=${ENVS:-128}
@@ -46,10 +47,17 @@ if has stage2; then
     --envs "$ENVS" --workers 2 --iterations 5000 --max-minutes "${STAGE2_MINUTES:-65}" --seed 1 \
     --reward-weight torque=-0.5 --reward-weight joint=-0.25
 fi
+if has stage2more; then
+  "$FD" train-policy --out "$OUT/runs/s3" --stage 2 --init "$OUT/init_fit" --resume "$OUT/runs/s2/final.pt" \
+    --envs "$ENVS" --workers 2 --iterations 5000 --max-minutes 19 --seed 2 \
+    --reward-weight torque=-0.5 --reward-weight joint=-0.25
+fi
+RUNS=("$OUT/runs/s1" "$OUT/runs/s2")
+[[ -d "$OUT/runs/s3/curve" ]] && RUNS+=("$OUT/runs/s3")
 if has curve; then
   # Selection states: these choose the checkpoint, by a rule fixed before training: the lowest
   # f_contact among checkpoints with N_illegal <= 10%, else the lowest f_contact.
-  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/s1" "$OUT/runs/s2" --out "$OUT/curve_select" --every 3
+  "$PY" scripts/policy_curve.py "$OUT/init_select" "${RUNS[@]}" --out "$OUT/curve_select" --every 3
   "$PY" - "$OUT" <<'PYEOF'
 import csv, shutil, sys
 out = sys.argv[1]
@@ -66,7 +74,7 @@ if has heldout; then
   "$FD" eval-damage "$OUT/init_heldout_first" --controller damping --controller "$POLICY" --controller policy/pretrained/policy.onnx --out "$OUT/heldout_first"
   "$FD" eval-damage "$OUT/init_heldout_spread4" --controller damping --controller "$POLICY" --controller policy/pretrained/policy.onnx --out "$OUT/heldout_spread4"
   # The held-out curve, reported next to the selection curve (nothing is chosen on it).
-  "$PY" scripts/policy_curve.py "$OUT/init_heldout_first" "$OUT/runs/s1" "$OUT/runs/s2" --out "$OUT/curve_heldout" --every 3
+  "$PY" scripts/policy_curve.py "$OUT/init_heldout_first" "${RUNS[@]}" --out "$OUT/curve_heldout" --every 3
 fi
 if has rq3; then
   POLICY=${POLICY:-$OUT/chosen.onnx}
