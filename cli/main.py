@@ -415,10 +415,10 @@ def train_policy_cmd(
     for item in reward_weight:
         name, sep, value = item.partition("=")
         try:
-            overrides[name.strip()] = float(value) if sep else math.nan
+            if not sep:
+                raise ValueError(item)
+            overrides[name.strip()] = float(value)
         except ValueError:
-            fail(f"--reward-weight wants NAME=NUMBER, got {item!r}")
-        if not sep:
             fail(f"--reward-weight wants NAME=NUMBER, got {item!r}")
     weights = run(reward_weights, overrides)
     env_config = EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd, reward=replace(ENV.reward, weights=weights))

@@ -98,8 +98,7 @@ def split_init_states(init_dir: Path, train_dir: Path, held_out_dir: Path, held_
 
 
 def _write_subset(manifest: dict, table, out_dir: Path, split: dict) -> None:
-    if (out_dir / "manifest.json").exists():
-        raise FalldataError(f"{out_dir} already holds an init-state set")
+    """One side of a split as a complete init-state folder (split_init_states checked it is new)."""
     encoded = parquet_bytes(table)
     relative = "states/file-000.parquet"
     atomic_write_bytes(out_dir / relative, encoded)

@@ -53,7 +53,7 @@ def _init_worker(policy_name: str, robot_xml: str | None) -> None:
     # `base`: the one model a task's trials step on (rollout_protective_episodes); `scratch`:
     # where each trial's factor edits are built; one MjData per slot.
     _WORKER.update(policy=policy, robot=robot, base=copy.deepcopy(robot.model), scratch=copy.deepcopy(robot.model),
-                   datas=[], controllers={})
+                   layout=DamageLayout.from_robot(robot), datas=[], controllers={})
 
 
 def _data(k: int) -> mujoco.MjData:
@@ -89,7 +89,7 @@ def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
         trials.append(ProtectiveTrial(base, data, _controller(controller_name, k, nominal_input), row["gain_scale"],
                                       fields))
     metrics = rollout_protective_episodes(robot, trials)
-    layout = _WORKER.setdefault("layout", DamageLayout.from_robot(robot))
+    layout = _WORKER["layout"]
     return [{**{key: v for key, v in asdict(m).items() if np.isscalar(v)},
              "tau_joint": robot.joint_names[int(np.argmax(m.joint_torque_peak_nm))],
              "f_contact_link": layout.link_names[int(np.argmax(m.contact_force_peak_n))]} for m in metrics]
