@@ -70,6 +70,13 @@ class RewardWeights:
     #: -6: fine-tuning at -1 and then -3 left the held-out f_contact above damping mode's
     #: (policy/pretrained/README.md).
     peak_contact: float = -6.0
+    #: falldata's addition, the torque counterpart of peak_contact: the largest joint load
+    #: torque of the step in N*m, unnormalised (per RewardConfig.torque_unit_nm beyond
+    #: RewardConfig.peak_torque_threshold_nm). The paper's r_torque sums rated-torque ratios,
+    #: so the 5-25 N*m arm joints dominate it while eval-damage's tau, the largest N*m of any
+    #: joint, sits on the 50 N*m waist (55-80% of peaks, README "Where the peaks are").
+    #: 0 = off (the default; scripts/protective_policy.sh's tau step turns it on).
+    peak_torque: float = 0.0
 
 
 def reward_weights(overrides: dict[str, float], base: RewardWeights = RewardWeights()) -> RewardWeights:
@@ -98,6 +105,10 @@ class RewardConfig:
     #: peak_contact penalises the largest part force beyond this: the robot's weight (35 kg * g),
     #: what the ground must carry anyway once the robot lies still.
     peak_force_threshold_n: float = 343.0
+    #: peak_torque penalises the largest joint load torque beyond this: the waist roll and pitch
+    #: motors' rating (G1 actuatorfrcrange), the joints that carry eval-damage's tau peaks.
+    peak_torque_threshold_nm: float = 50.0
+    torque_unit_nm: float = 100.0                  # peak_torque is penalised per 100 N*m
     soft_limit_fraction: float = 0.95              # joint_limit penalises beyond this share of the range
     #: The step reward is clipped below at -clip_per_step: a solver artifact (a one-step
     #: force spike of many kN) must not swamp the value function's scale.

@@ -1,8 +1,9 @@
 """Damage-aware reward (paper: "Damage-Aware Reward"): one small function per term.
 
 r_total = r_impact + r_regulation, r_impact = w_c r_contact + w_j r_joint + w_e r_torque,
-plus one term of falldata's own, r_peak_contact (the unweighted largest part force; see
-config.RewardWeights.peak_contact for why).
+plus two terms of falldata's own, r_peak_contact and r_peak_torque (the unweighted largest
+part force and joint torque, what eval-damage's f_contact and tau measure; see
+config.RewardWeights.peak_contact and .peak_torque for why).
 Every term returns a penalty >= 0 per env; the (negative) weights are
 config.RewardWeights. Impact terms are measured after every 5 ms sim step from
 falldata.damage.metrics's per-step quantities and the control step keeps the largest of its 4
@@ -39,6 +40,8 @@ class RewardSpec:
     alpha: float
     force_unit_n: float
     peak_force_threshold_n: float
+    peak_torque_threshold_nm: float
+    torque_unit_nm: float
 
 
 def reward_spec(layout: DamageLayout, parts: ContactParts, config: RewardConfig) -> RewardSpec:
@@ -46,7 +49,7 @@ def reward_spec(layout: DamageLayout, parts: ContactParts, config: RewardConfig)
     mid, half = 0.5 * (low + high), 0.5 * (high - low) * config.soft_limit_fraction
     return RewardSpec(parts, layout, np.full(len(layout.link_body_ids), config.joint_force_threshold_n),
                       mid - half, mid + half, config.contact_alpha, config.force_unit_n,
-                      config.peak_force_threshold_n)
+                      config.peak_force_threshold_n, config.peak_torque_threshold_nm, config.torque_unit_nm)
 
 
 # -- what a sim step gives ---------------------------------------------------------------------
@@ -119,6 +122,12 @@ def r_torque(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
     return np.maximum(np.abs(s.joint_torque_nm) / spec.layout.torque_limit_nm - 1.0, 0.0).sum(axis=-1)[()]
 
 
+def r_peak_torque(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
+    """[max over joints of |tau| - tau_threshold]_+ (per 100 N*m), every joint alike (not in the paper)."""
+    peak = np.abs(s.joint_torque_nm).max(axis=-1, initial=0.0)
+    return (np.maximum(peak - spec.peak_torque_threshold_nm, 0.0) / spec.torque_unit_nm)[()]
+
+
 # -- regulation terms (per control step): each a penalty per env --------------------------------------
 @dataclass(frozen=True, eq=False)
 class ControlSample:
@@ -153,6 +162,7 @@ def r_action_rate(c: ControlSample, spec: RewardSpec) -> np.ndarray:
 
 IMPACT_TERMS: dict[str, Callable[[SubstepSample, RewardSpec], np.ndarray]] = {
     "contact": r_contact, "joint": r_joint, "torque": r_torque, "peak_contact": r_peak_contact,
+    "peak_torque": r_peak_torque,
 }
 REGULATION_TERMS: dict[str, Callable[[ControlSample, RewardSpec], np.ndarray]] = {
     "joint_limit": r_joint_limit, "joint_vel": r_joint_vel, "joint_acc": r_joint_acc, "action_rate": r_action_rate,

@@ -28,7 +28,7 @@ from policy.observations import CRITIC_DIM
 from policy.randomization import restitution_to_damping_ratio
 from policy.rewards import (
     GRAVITY_M_S2, ControlSample, SubstepSample, measure_substep, r_action_rate, r_contact, r_joint,
-    r_joint_acc, r_joint_limit, r_joint_vel, r_peak_contact, r_torque, reward_spec,
+    r_joint_acc, r_joint_limit, r_joint_vel, r_peak_contact, r_peak_torque, r_torque, reward_spec,
 )
 from policy.scene import capsule_scene_with_floor_pairs, stage_robot
 from policy.vulnerability import contact_parts
@@ -166,6 +166,17 @@ def test_joint_and_torque_terms_penalise_only_beyond_their_limits(boxes):
     torque = np.where(np.isfinite(rated), 2.5 * rated, 1e9)
     s = SubstepSample(np.zeros(1), np.zeros(1, bool), reaction, torque)
     assert r_torque(s, spec) == pytest.approx(1.5 * np.isfinite(rated).sum())
+
+
+def test_peak_torque_term_is_the_largest_joint_torque_beyond_the_threshold_whatever_its_rating(boxes):
+    _, layout, _, spec = boxes
+    n_joints = len(layout.dof_adr)
+    torque = np.zeros((2, n_joints))
+    torque[0, 0] = -450.0                     # sign does not matter: a load either way
+    torque[1, :] = 30.0                       # every joint below the 50 N*m threshold
+    s = SubstepSample(np.zeros((2, 1)), np.zeros((2, 1), bool), np.zeros((2, 1)), torque)
+    assert spec.peak_torque_threshold_nm == 50.0
+    np.testing.assert_allclose(r_peak_torque(s, spec), [(450.0 - 50.0) / 100.0, 0.0])
 
 
 def test_regulation_terms(boxes):
@@ -339,7 +350,7 @@ def test_reward_terms_of_a_batch_are_each_envs_terms(boxes):
     s = SubstepSample(force, active, rng.uniform(0, 3000, (n, n_links)), rng.normal(0, 50, (n, n_joints)))
     c = ControlSample(*(rng.normal(size=(n, n_joints)) for _ in range(5)))
     batch_impact, batch_regulation = impact_penalties(s, spec), regulation_penalties(c, spec)
-    assert batch_impact.shape == (n, 4) and batch_impact[0, 0] == 0.0
+    assert batch_impact.shape == (n, 5) and batch_impact[0, 0] == 0.0
     for k in range(n):
         one = SubstepSample(force[k], active[k], s.joint_reaction_n[k], s.joint_torque_nm[k])
         np.testing.assert_allclose(batch_impact[k], impact_penalties(one, spec), rtol=1e-12)
