@@ -20,7 +20,7 @@ from cli.common import export_first, fail, print_summary, run
 from falldata.labels import DEFAULT_T1, DEFAULT_T2
 from falldata.sim.config import EpisodeConfig, GenerateConfig
 from falldata.sim.falls import FallConfirmConfig
-from policy.config import EnvConfig
+from policy.config import EnvConfig, PPOConfig
 
 GENERATE = GenerateConfig()
 EPISODE = EpisodeConfig()
@@ -404,6 +404,9 @@ def train_policy_cmd(
         [], "--reward-weight",
         help="NAME=W: replace one reward term's weight (<= 0; repeat for several). Terms and defaults: "
              + ", ".join(f"{k}={v:g}" for k, v in asdict(ENV.reward.weights).items()) + "."),
+    entropy_coef: float = typer.Option(
+        PPOConfig.entropy_coef, "--entropy-coef", min=0.0,
+        help="PPO entropy bonus (>= 0): lower lets the policy's action noise shrink."),
 ) -> None:
     """Train the protective policy with PPO (rsl_rl, asymmetric actor-critic) and export its ONNX actor."""
     from dataclasses import replace
@@ -423,7 +426,8 @@ def train_policy_cmd(
     weights = run(reward_weights, overrides)
     env_config = EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd, reward=replace(ENV.reward, weights=weights))
     result = run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
-                 num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes, env_config=env_config)
+                 num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes, env_config=env_config,
+                 ppo=PPOConfig(entropy_coef=entropy_coef))
     typer.echo(f"{result['run_dir']}: {result['iterations_done']} iterations, {result['env_steps']} env steps in "
                f"{result['wall_s']:.0f} s ({result['env_steps_per_s']:.0f}/s); actor: {result['onnx']}")
 

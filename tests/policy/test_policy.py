@@ -378,9 +378,10 @@ def test_train_policy_cli_takes_reward_weights_into_its_config(tmp_path):
 
     out = tmp_path / "run"
     result = CliRunner().invoke(app, ["train-policy", "--out", str(out), "--stage", "1", "--iterations", "1",
-                                      "--envs", "2", "--reward-weight", "torque=-0.5"])
+                                      "--envs", "2", "--reward-weight", "torque=-0.5", "--entropy-coef", "0.001"])
     assert result.exit_code == 0, result.output
-    assert json.loads((out / "config.json").read_text())["env"]["reward"]["weights"]["torque"] == -0.5
+    config = json.loads((out / "config.json").read_text())
+    assert config["env"]["reward"]["weights"]["torque"] == -0.5 and config["ppo"]["entropy_coef"] == 0.001
     for bad in ("torque", "torque=x", "nosuch=-1"):
         failed = CliRunner().invoke(app, ["train-policy", "--out", str(tmp_path / "bad"), "--reward-weight", bad])
         assert failed.exit_code != 0 and not (tmp_path / "bad").exists()
