@@ -57,17 +57,23 @@ RUNS=("$OUT/runs/s1" "$OUT/runs/s2")
 [[ -d "$OUT/runs/s3/curve" ]] && RUNS+=("$OUT/runs/s3")
 if has stage2tau; then
   # The tau attempt: the shipped actor (stage2more's last) trained on with r_peak_torque, the
-  # largest joint load torque (what eval-damage's tau measures; policy/config.py), on.
+  # largest joint load torque (what eval-damage's tau measures; policy/config.py), on: t3,
+  # stopped by hand at iteration 800 after selection-state checks, then t4 resumed from it
+  # without the entropy bonus (policy std had risen to 1.75).
   "$FD" train-policy --out "$OUT/runs/t3" --stage 2 --init "$OUT/init_fit" --resume "$OUT/runs/s3/final.pt" \
-    --envs "$ENVS" --workers 2 --iterations 5000 --max-minutes "${TAU_MINUTES:-72}" --seed 3 \
+    --envs "$ENVS" --workers 2 --iterations 800 --seed 3 \
+    --reward-weight torque=-0.5 --reward-weight joint=-0.25 --reward-weight peak_torque=-3
+  "$FD" train-policy --out "$OUT/runs/t4" --stage 2 --init "$OUT/init_fit" --resume "$OUT/runs/t3/model_800.pt" \
+    --envs "$ENVS" --workers 2 --iterations 5000 --max-minutes "${TAU_MINUTES:-70}" --seed 4 --entropy-coef 0 \
     --reward-weight torque=-0.5 --reward-weight joint=-0.25 --reward-weight peak_torque=-3
 fi
 if has curvetau; then
-  # Its selection curve (t3's actors only), and its rule, fixed before any t3 actor was
-  # evaluated: the lowest tau/tau_damping + f_contact/f_contact_damping among actors with
+  # Their selection curve, and the rule fixed before any of their actors was evaluated in
+  # full: the lowest tau/tau_damping + f_contact/f_contact_damping among actors with
   # N_illegal <= 10%, else among all; it replaces OUT/chosen.onnx only if it also scores
-  # below the actor chosen before (stage2more's last, in the same curve call).
-  "$PY" scripts/policy_curve.py "$OUT/init_select" "${RUNS[@]}" "$OUT/runs/t3" --out "$OUT/curve_select_tau" --every 3 \
+  # below the actor chosen before (stage2more's last, the curve's first point).
+  "$PY" scripts/policy_curve.py "$OUT/init_select" "${RUNS[@]}" "$OUT/runs/t3" "$OUT/runs/t4" \
+    --out "$OUT/curve_select_tau" --every 3 \
     --after-steps "$("$PY" -c "import re,sys,pathlib;print(sum(max(int(re.search(r'(\d{10})',p.name).group(1)) for p in pathlib.Path(r,'curve').glob('policy_*.onnx')) for r in sys.argv[1:])-1)" "${RUNS[@]}")"
   "$PY" - "$OUT" <<'PYEOF'
 import csv, shutil, sys
@@ -75,14 +81,14 @@ out = sys.argv[1]
 rows = list(csv.DictReader(open(f"{out}/curve_select_tau/curve.csv")))
 score = lambda r: (float(r["max_joint_torque_nm"]) / float(r["damping_max_joint_torque_nm"])
                    + float(r["max_contact_force_n"]) / float(r["damping_max_contact_force_n"]))
-before, tau_rows = rows[0], [r for r in rows if r["run"] == "t3"]
+before, tau_rows = rows[0], [r for r in rows if r["run"] in ("t3", "t4")]
 legal = [r for r in tau_rows if float(r["illegal_contact"]) <= 0.10]
 pick = min(legal or tau_rows, key=score)
-print(f"before: {before['onnx']} score {score(before):.4f}; t3 pick: {pick['onnx']} at {pick['env_steps']} env steps, "
+print(f"before: {before['onnx']} score {score(before):.4f}; pick: {pick['onnx']} at {pick['env_steps']} env steps, "
       f"score {score(pick):.4f}, tau {pick['max_joint_torque_nm']}, f_contact {pick['max_contact_force_n']}")
 if score(pick) < score(before):
     shutil.copy(pick["onnx"], f"{out}/chosen.onnx")
-    print("chosen.onnx <- the t3 pick")
+    print("chosen.onnx <- the pick")
 PYEOF
 fi
 if has curve; then
