@@ -9,7 +9,13 @@
     comparable states: the physics states (a) recorded, each restored with mj_setState and
     stepped SUBSTEPS times, on one model carrying each episode's trip geometry and dynamics
     mismatch from their onset (only the mj_step calls are timed);
-    and the ratio (a) / (b), the target being >= 0.8;
+    and the ratio (a) / (b);
+(b') the limit issue 13 names: bare `mujoco.batch` stepping of the same recorded states with
+    the same thread count (one thread, as one generate worker runs), `--envs` simulations each
+    with its own MjData (as the pipeline's envs have) and its episode's edited fields expanded
+    per simulation (except the trip terrain's heightfield, asset data that mujoco.batch cannot
+    expand); only the `step(nstep=SUBSTEPS)` calls are timed. The ratio (a) / (b') is
+    the one the target (>= 0.85) is on;
 (c) the whole `generate` pipeline (simulation, Parquet shards, metadata) with 1 and 2 workers,
     each run in a fresh process: episodes/s and sim steps/s of an N-episode run, the steady
     rate (from the N/2- and N-episode runs, so that start-up cancels) and the scaling factor;
@@ -52,7 +58,7 @@ from falldata.sim.restore import MUTABLE_MODEL_FIELDS  # noqa: E402
 from falldata.sim.simulator import FallSimulator  # noqa: E402
 
 PAPER_TRAJECTORIES = 81_920
-TARGET_RATIO = 0.8
+TARGET_RATIO = 0.85
 
 
 class Clock:
@@ -103,6 +109,56 @@ def bare_replay(robot, results) -> tuple[int, float, float]:
             cpu += time.process_time() - c0
             n += SUBSTEPS
     return n, wall, cpu
+
+
+def batch_replay(robot, results, nsim: int) -> tuple[int, float, float]:
+    """(sim steps, wall s, CPU s) of `mujoco.batch` stepping alone (1 thread, `nsim` simulations,
+    one MjData each), replaying the recorded states of `results`: episode e runs on simulation
+    e % nsim, and every round steps each simulation's next recorded state for SUBSTEPS substeps."""
+    from mujoco.batch import Batch
+
+    model = robot.model
+    batch = Batch(model, nsim, nthread=1, persistent=True)
+    # hfield_data is asset data, which mujoco.batch shares and cannot expand: terrain-trip
+    # episodes step here on the flat field (their recorded states are set every step all the same).
+    fields = {name: batch.expand(name) for name in MUTABLE_MODEL_FIELDS if name != "hfield_data"}
+    state_fields = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl")
+    bound = {name: batch.bind(name) for name in state_fields}
+    scratch_model, scratch = copy.deepcopy(model), mujoco.MjData(model)
+    pristine = {name: getattr(model, name).copy() for name in MUTABLE_MODEL_FIELDS}
+    lanes = [results[i::nsim] for i in range(nsim)]
+    cursor = [[0, 0, None] for _ in range(nsim)]     # per simulation: episode, step, edits in force
+    n, wall, cpu = 0, 0.0, 0.0
+    while True:
+        ids = []
+        for sim, lane in enumerate(lanes):
+            c = cursor[sim]
+            while c[0] < len(lane) and c[1] >= lane[c[0]].length:
+                c[0], c[1], c[2] = c[0] + 1, 0, None
+            if c[0] >= len(lane):
+                continue
+            res, k = lane[c[0]], c[1]
+            factors_json = json.dumps(res.factor_records())
+            edits = [f["name"] for f in model_edits(factors_json, k * CONTROL_DT_S)]
+            if edits != c[2]:
+                for name, value in pristine.items():
+                    getattr(scratch_model, name)[:] = value
+                apply_model_edits(robot, scratch_model, factors_json, k * CONTROL_DT_S)
+                for name, values in fields.items():
+                    values[sim] = getattr(scratch_model, name)
+                c[2] = edits
+            mujoco.mj_setState(model, scratch, res.frames["physics_state"][k], PHYSICS_STATE_SPEC)
+            for name, values in bound.items():
+                values[sim] = getattr(scratch, name)
+            c[1] += 1
+            ids.append(sim)
+        if not ids:
+            return n, wall, cpu
+        w0, c0 = time.perf_counter(), time.process_time()
+        batch.step(ids, nstep=SUBSTEPS)
+        wall += time.perf_counter() - w0
+        cpu += time.process_time() - c0
+        n += SUBSTEPS * len(ids)
 
 
 def run_generate(out_dir: Path, episodes: int, workers: int, seed: int, executor: str = "process"):
@@ -216,11 +272,19 @@ def main(argv=None) -> int:
     bw, bc = b_steps / b_wall, b_steps / b_cpu
     rows.append(("(b) bare mj_step, recorded states", f"{fmt_rate(bw)} steps/s",
                  f"CPU {fmt_rate(bc)}/s; one model + data, each episode's trip geometry / dynamics"))
-    ratio_wall, ratio_cpu = a_wall / bw, a_cpu / bc
-    verdict = "meets" if min(ratio_wall, ratio_cpu) >= TARGET_RATIO else "below"
-    rows.append(("(a)/(b) ratio", f"{ratio_wall:.2f}",
-                 f"CPU {ratio_cpu:.2f}; (a') CPU {(steps / cpu2) / bc:.2f}; target >= {TARGET_RATIO} ({verdict})"))
+    rows.append(("(a)/(b) ratio", f"{a_wall / bw:.2f}", f"CPU {a_cpu / bc:.2f}; (a') CPU {(steps / cpu2) / bc:.2f}"))
     print("(b) done", flush=True)
+    nsim = min(args.envs, shard)
+    bb_steps, bb_wall, bb_cpu = batch_replay(robot, results, nsim)
+    bbw, bbc = bb_steps / bb_wall, bb_steps / bb_cpu
+    rows.append(("(b') bare mujoco.batch, recorded states", f"{fmt_rate(bbw)} steps/s",
+                 f"CPU {fmt_rate(bbc)}/s; 1 thread, {nsim} simulations with their own MjData and edited fields; "
+                 f"{bbw / bw:.2f}x (b)"))
+    ratio_wall, ratio_cpu = a_wall / bbw, a_cpu / bbc
+    verdict = "meets" if min(ratio_wall, ratio_cpu) >= TARGET_RATIO else "below"
+    rows.append(("(a)/(b') ratio", f"{ratio_wall:.2f}",
+                 f"CPU {ratio_cpu:.2f}; (a') CPU {(steps / cpu2) / bbc:.2f}; target >= {TARGET_RATIO} ({verdict})"))
+    print("(b') done", flush=True)
     del results
 
     # (c)-(e) the whole pipeline, each run in a fresh process: N/2 and N episodes with 1 and 2

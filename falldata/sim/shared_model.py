@@ -5,8 +5,8 @@ gains) touch a few small arrays, but a model copy per env is 80 MB, and MuJoCo's
 0.56-0.72x of its speed when 64 envs each step their own copy instead of sharing one
 (bench/engine.py (f), falling states): the caches then hold 64 models' meshes and tables.
 `SharedModel` keeps one model and, per simulation, its own values of the named fields;
-`use(k)` writes simulation k's values in before it steps (skipped when they are already
-there), which gives the numbers a model copy holding those values gives, to the bit
+`use(k)` writes simulation k's values in before it steps (skipping the fields whose values
+are already there: most simulations hold the model's own values of most fields), which gives the numbers a model copy holding those values gives, to the bit
 (tests/sim/test_shared_model.py). The fields are what mujoco.batch's `expand()` would make
 per-simulation; the rest of the model is shared.
 """
@@ -30,6 +30,10 @@ class SharedModel:
         self.model = _copy.deepcopy(model) if copy else model
         self.fields = tuple(fields)
         self.values = {f: np.repeat(getattr(model, f)[None], n_sims, axis=0) for f in self.fields}
+        self._base = {f: getattr(model, f).copy() for f in self.fields}
+        # edited[k]: the fields whose simulation-k values may differ from the base (the model's
+        # own); use() writes only the fields edited for the loaded simulation or the next one.
+        self._edited: list[set[str]] = [set() for _ in range(n_sims)]
         self._loaded: int | None = None          # whose values the model holds now (None: unknown)
 
     @property
@@ -38,10 +42,12 @@ class SharedModel:
 
     def use(self, k: int) -> mujoco.MjModel:
         """The model, holding simulation k's values of the per-simulation fields."""
-        if self._loaded != k:
-            model = self.model
-            for name, values in self.values.items():
-                getattr(model, name)[...] = values[k]
+        loaded = self._loaded
+        if loaded != k:
+            model, values = self.model, self.values
+            names = self.fields if loaded is None else self._edited[k] | self._edited[loaded]
+            for name in names:
+                getattr(model, name)[...] = values[name][k]
             self._loaded = k
         return self.model
 
@@ -53,6 +59,10 @@ class SharedModel:
         """Simulation k's values become `fields` ({name: value} for every per-simulation field)."""
         for name, values in self.values.items():
             values[k] = fields[name]
+            if np.array_equal(values[k], self._base[name]):
+                self._edited[k].discard(name)
+            else:
+                self._edited[k].add(name)
         if self._loaded == k:
             self._loaded = None
 
@@ -61,4 +71,5 @@ class SharedModel:
         functions that edit a model's arrays in place, e.g. falldata.sim.pd.apply_pd_gains)."""
         if self._loaded == k:
             self._loaded = None                   # the caller edits k's values: reload before stepping
+        self._edited[k].update(names)
         return SimpleNamespace(**{name: self.values[name][k] for name in names})

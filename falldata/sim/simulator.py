@@ -335,21 +335,26 @@ class SimEnv:
 
     def _queue_and_step(self, target: np.ndarray) -> None:
         """Queue `target` behind the active latency, then run the substeps, keeping sensors."""
-        latency = max((f.action_latency_s(dr.params) for f, dr in self._delaying), default=0.0)
         pending, d, m = self.pending, self.data, self._stepping_model()
         sim_step = self.sim_step
-        pending.append((sim_step + int(round(latency / SIM_DT_S)), target))
         sensordata, cfrc_int, ctrl, found = self._sensordata, self._cfrc_int, self._ctrl, self.nonfoot_found_adr
         step, count_nonzero = mujoco.mj_step, np.count_nonzero
+        watch = self._watch_contact
+        if self._delaying or pending:
+            latency = max((f.action_latency_s(dr.params) for f, dr in self._delaying), default=0.0)
+            pending.append((sim_step + int(round(latency / SIM_DT_S)), target))
+        else:
+            ctrl[:] = target          # no latency and nothing queued: the target acts from this substep
         for sensor_row, cfrc_row in self._substep_rows:
             while pending and pending[0][0] <= sim_step:
                 ctrl[:] = pending.popleft()[1]
             step(m, d)
             sensor_row[:] = sensordata
             cfrc_row[:] = cfrc_int
-            if self._watch_contact and count_nonzero(sensordata[found]):
+            if watch and count_nonzero(sensordata[found]):
                 self.sim_step = sim_step
                 self._open_contact()
+                watch = False
             sim_step += 1
         self.sim_step = sim_step
 
