@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from falldata.damage.metrics import (
-    CONTACT_FORCE_EPS_N, CapturedStep, DamageLayout, capture_step, decode_contacts,
+    CONTACT_FORCE_EPS_N, CapturedStep, DamageLayout, capture_step, decode_contacts, joint_reaction_forces_of,
 )
 from policy.config import RewardConfig, RewardWeights
 from policy.vulnerability import ContactParts
@@ -92,7 +92,7 @@ def measure_substep(model: mujoco.MjModel, data: mujoco.MjData, spec: RewardSpec
 def measure_captured_substeps(model: mujoco.MjModel, steps: Sequence[CapturedStep], spec: RewardSpec) -> SubstepSample:
     """The impact terms' inputs of n envs' captured sim steps (falldata.damage.metrics.capture_step)."""
     force, active = _part_forces(decode_contacts(model, [s.contacts for s in steps]), model, len(steps), spec)
-    return SubstepSample(force, active, np.stack([s.joint_reaction_force_n for s in steps]),
+    return SubstepSample(force, active, joint_reaction_forces_of(steps),
                          np.stack([s.joint_torque_nm for s in steps]))
 
 

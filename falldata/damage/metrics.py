@@ -44,7 +44,7 @@ on the metrics only: the solver still resolves such contacts, so they reach f_jo
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import mujoco
 import numpy as np
@@ -188,9 +188,11 @@ def contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> ContactSet:
     return decode_contacts(model, [raw_contacts(data)])
 
 
-@dataclass(frozen=True, eq=False)
-class RawContacts:
-    """One simulation's contact list at a step, as MuJoCo holds it (all ncon contacts)."""
+class RawContacts(NamedTuple):
+    """One simulation's contact list at a step, as MuJoCo holds it (all ncon contacts).
+
+    (A NamedTuple, as CapturedStep: one is made per simulation and sim step, and a frozen
+    dataclass's __init__ costs several times as much.)"""
 
     geom: np.ndarray           # [c, 2]
     efc_address: np.ndarray    # [c], -1 for a contact outside the solver
@@ -203,9 +205,11 @@ class RawContacts:
 def raw_contacts(data: mujoco.MjData, copy: bool = False) -> RawContacts:
     """`data`'s contacts now (views of MjData, or copies that survive the next step)."""
     ncon, con = data.ncon, data.contact
-    fields = (con.geom[:ncon], con.efc_address[:ncon], con.dim[:ncon], con.frame[:ncon], con.friction[:ncon],
-              data.efc_force)
-    return RawContacts(*(f.copy() for f in fields)) if copy else RawContacts(*fields)
+    if copy:                      # spelled out: this runs once per simulation and sim step
+        return RawContacts(con.geom[:ncon].copy(), con.efc_address[:ncon].copy(), con.dim[:ncon].copy(),
+                           con.frame[:ncon].copy(), con.friction[:ncon].copy(), data.efc_force.copy())
+    return RawContacts(con.geom[:ncon], con.efc_address[:ncon], con.dim[:ncon], con.frame[:ncon],
+                       con.friction[:ncon], data.efc_force)
 
 
 def decode_contacts(model: mujoco.MjModel, raws: Sequence[RawContacts]) -> ContactSet:
@@ -319,10 +323,19 @@ def joint_load_torques_nm(data: mujoco.MjData, layout: DamageLayout) -> np.ndarr
 
 def joint_limit_torques_nm(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> np.ndarray:
     """[J] signed torque of the joint-limit stops alone (J^T of the limit rows' forces)."""
-    rows = data.efc_type == _LIMIT_JOINT
-    if not rows.any():
-        return np.zeros(len(layout.dof_adr))
-    force = np.where(rows, data.efc_force, 0.0)
+    if model.ntendon == 0:
+        # MuJoCo orders the constraint rows equality, friction, limit, contact; without
+        # tendons the nl limit rows are all joint limits: the same vector as the type test below.
+        if data.nl == 0:
+            return np.zeros(len(layout.dof_adr))
+        first = data.ne + data.nf
+        force = np.zeros(data.nefc)
+        force[first:first + data.nl] = data.efc_force[first:first + data.nl]
+    else:
+        rows = data.efc_type == _LIMIT_JOINT
+        if not rows.any():
+            return np.zeros(len(layout.dof_adr))
+        force = np.where(rows, data.efc_force, 0.0)
     qfrc = np.zeros(model.nv)
     mujoco.mj_mulJacTVec(model, data, qfrc, force)
     return qfrc[layout.dof_adr]
@@ -335,9 +348,14 @@ def joint_reaction_forces_n(model: mujoco.MjModel, data: mujoco.MjData, layout: 
     accelerometers). Otherwise it is computed here, after the step: it then uses the new
     qvel with the step's accelerations, a one-step lag in the velocity-product terms only.
     """
+    return _norm3(joint_reaction_vectors_n(model, data, layout))
+
+
+def joint_reaction_vectors_n(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> np.ndarray:
+    """[L, 3] the force each link receives from its parent (cfrc_int's force part, a copy)."""
     if not data.flg_rnepost:
         mujoco.mj_rnePostConstraint(model, data)
-    return _norm3(data.cfrc_int[layout.link_body_ids, 3:6])
+    return data.cfrc_int[layout.link_body_ids, 3:6]
 
 
 def joint_limit_violations(q: np.ndarray, layout: DamageLayout) -> np.ndarray:
@@ -378,16 +396,15 @@ def measure_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayou
     return measure_captured(model, [capture_step(model, data, layout)], layout).row(0)
 
 
-@dataclass(frozen=True, eq=False)
-class CapturedStep:
+class CapturedStep(NamedTuple):
     """What the damage metrics (and the policy's impact terms) read of one simulation's sim
     step, copied out of its MjData so that the simulation can step on before a batch of
-    such captures is measured (`measure_captured`)."""
+    such captures is measured (`measure_captured`; `joint_reaction_forces_of` for f_joint)."""
 
     contacts: RawContacts
     joint_torque_nm: np.ndarray        # [J] signed constraint load torque
     joint_limit_torque_nm: np.ndarray  # [J] signed
-    joint_reaction_force_n: np.ndarray  # [L]
+    joint_reaction_vector_n: np.ndarray  # [L, 3] (its norm, f_joint, is taken for all at once)
     joint_qpos: np.ndarray             # [J] (limit violations are counted for all at once)
 
 
@@ -397,9 +414,14 @@ def capture_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayou
         contacts=raw_contacts(data, copy=True),
         joint_torque_nm=joint_load_torques_nm(data, layout),
         joint_limit_torque_nm=joint_limit_torques_nm(model, data, layout),
-        joint_reaction_force_n=joint_reaction_forces_n(model, data, layout),
+        joint_reaction_vector_n=joint_reaction_vectors_n(model, data, layout),
         joint_qpos=data.qpos[layout.qpos_adr],
     )
+
+
+def joint_reaction_forces_of(steps: Sequence[CapturedStep]) -> np.ndarray:
+    """[n, L] f_joint of n captured steps: joint_reaction_forces_n of each, in one pass."""
+    return _norm3(np.stack([s.joint_reaction_vector_n for s in steps]))
 
 
 def measure_captured(model: mujoco.MjModel, steps: Sequence[CapturedStep], layout: DamageLayout) -> StepDamage:
@@ -415,7 +437,7 @@ def measure_captured(model: mujoco.MjModel, steps: Sequence[CapturedStep], layou
         illegal_parts=illegal_contact_parts(contacts, model, layout, n),
         joint_torque_nm=np.stack([s.joint_torque_nm for s in steps]),
         joint_limit_torque_nm=np.stack([s.joint_limit_torque_nm for s in steps]),
-        joint_reaction_force_n=np.stack([s.joint_reaction_force_n for s in steps]),
+        joint_reaction_force_n=joint_reaction_forces_of(steps),
         n_limit_violations=joint_limit_violations(np.stack([s.joint_qpos for s in steps]), layout),
     )
 

@@ -9,7 +9,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from falldata.damage.metrics import DamageAccumulator, DamageLayout, adjacent_bodies, contact_forces
+from falldata.damage.metrics import (
+    DamageAccumulator, DamageLayout, adjacent_bodies, contact_forces, joint_limit_torques_nm,
+)
 from falldata.damage.tables import format_table, paired_difference, summarise
 from falldata.errors import FalldataError
 
@@ -180,6 +182,33 @@ def test_pendulum_driven_into_its_limit():
     tolerant = DamageAccumulator(DamageLayout.from_model(model, limit_tolerance=0.05), model)
     _run(model, data, tolerant, 10)
     assert tolerant.metrics().max_joint_limit_violations == 0
+
+
+
+@pytest.mark.unit
+def test_limit_torque_rows_by_position_equal_rows_by_type():
+    # joint_limit_torques_nm takes the limit rows by their place (after equality and friction
+    # rows, before contacts) when the model has no tendons: the same vector as testing every
+    # row's type, with friction-loss rows and contacts around them.
+    body = FLOOR + _box(0.3, name="crate", x=3.0) + "".join(f"""
+    <body name="arm{k}" pos="{k} 0 1">
+      <joint name="hinge{k}" type="hinge" axis="0 0 1" range="-30 30" limited="true" frictionloss="0.2"/>
+      <geom type="capsule" fromto="0 0 0 0.5 0 0" size="0.02" mass="1"/>
+    </body>""" for k in range(2))
+    model = _model(body, actuators='<motor joint="hinge0"/><motor joint="hinge1"/>')
+    data = mujoco.MjData(model)
+    layout = DamageLayout.from_model(model)
+    data.ctrl[:] = [100.0, -100.0]
+    limit = int(mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT)
+    seen_limits = 0
+    for _ in range(300):
+        mujoco.mj_step(model, data)
+        by_type = np.zeros(model.nv)
+        mujoco.mj_mulJacTVec(model, data, by_type, np.where(data.efc_type == limit, data.efc_force, 0.0))
+        got = joint_limit_torques_nm(model, data, layout)
+        assert np.array_equal(got, by_type[layout.dof_adr])
+        seen_limits += data.nl > 0 and data.nf > 0 and data.ncon > 0
+    assert seen_limits > 100               # the case was exercised: limits, friction rows and contacts at once
 
 
 # -- joint reaction force ----------------------------------------------------------------------
