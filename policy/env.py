@@ -46,7 +46,7 @@ from falldata.sim.shared_model import SharedModel
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from policy.config import EnvConfig
 from policy.init_sets import InitPool, pool_from_set, stage_one_pool
-from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, noisy_frame
+from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, frames_batch, noisy_frame
 from policy.randomization import RANDOMIZED_MODEL_FIELDS, apply_randomization, sample_randomization
 from policy.rewards import (
     IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_captured_substeps, regulation_penalties,
@@ -257,12 +257,13 @@ class FallEnv:
         self.history[ok, :-1] = self.history[ok, 1:]
         self.clean_history[ok, :-1] = self.clean_history[ok, 1:]
         progress = (self.episode_length_buf.numpy() + 1) / self.max_episode_length
-        for k in np.flatnonzero(ok):
-            data, action = self.datas[k], actions[k]
-            self.history[k, -1] = noisy_frame(data, robot.qpos_adr, robot.dof_adr, self.default_q, action,
-                                              self.config.noise, self.rngs[k])
-            self.clean_history[k, -1] = clean_frame(data, robot.qpos_adr, robot.dof_adr, self.default_q, action)
-            self.extras_obs[k] = critic_extras(data, self.root_body, float(progress[k]))
+        live = np.flatnonzero(ok)
+        noisy, clean = frames_batch(qpos[live], qvel[live], robot.qpos_adr, robot.dof_adr, self.default_q,
+                                    actions[live], self.config.noise, [self.rngs[k] for k in live])
+        self.history[live, -1] = noisy
+        self.clean_history[live, -1] = clean
+        for k in live:
+            self.extras_obs[k] = critic_extras(self.datas[k], self.root_body, float(progress[k]))
 
     def bounded_action(self, actions: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(actions, dtype=np.float64), self.action_low, self.action_high)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from falldata.contracts.attitude import roll_pitch_gravity
 from falldata.contracts.protective import (
     FRAME_SLICES, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, frame_from_data, protective_frame,
 )
@@ -40,6 +41,33 @@ def noisy_frame(data: mujoco.MjData, qpos_adr, dof_adr, default_q, action, noise
                            data.qvel[dof_adr] + rng.uniform(-noise.joint_vel_rad_s, noise.joint_vel_rad_s, n), action)
     out[FRAME_SLICES["projected_gravity"]] += rng.uniform(-noise.gravity, noise.gravity, 3)
     return out
+
+
+def frames_batch(qpos: np.ndarray, qvel: np.ndarray, qpos_adr, dof_adr, default_q, actions: np.ndarray,
+                 noise: NoiseConfig, rngs) -> tuple[np.ndarray, np.ndarray]:
+    """(noisy [n, 95], clean [n, 95]) frames of n envs from qpos [n, nq], qvel [n, nv] and the
+    previous actions [n, 29]: row k is noisy_frame / clean_frame of env k with `rngs[k]` (the
+    same draws in the same order, the frame arithmetic done for all envs at once)."""
+    def frames(quat, ang_vel, q_rel, dq):
+        rp, gravity = roll_pitch_gravity(quat)
+        return np.concatenate([rp, ang_vel, gravity, q_rel, dq, actions], axis=1)
+
+    q_rel, dq, ang_vel = qpos[:, qpos_adr] - default_q, qvel[:, dof_adr], qvel[:, 3:6]
+    clean = frames(qpos[:, 3:7], ang_vel, q_rel, dq)
+    if not noise.enabled:
+        return clean.copy(), clean
+    n, j = len(qpos), len(qpos_adr)
+    quat, d_ang, d_q, d_dq, d_g = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, j)), np.empty((n, j)), np.empty((n, 3))
+    for k, rng in enumerate(rngs):         # noisy_frame's draws, in its order
+        quat[k] = qpos[k, 3:7] + rng.uniform(-noise.quat, noise.quat, 4)
+        quat[k] /= np.linalg.norm(quat[k])
+        d_ang[k] = rng.uniform(-noise.ang_vel_rad_s, noise.ang_vel_rad_s, 3)
+        d_q[k] = rng.uniform(-noise.joint_pos_rad, noise.joint_pos_rad, j)
+        d_dq[k] = rng.uniform(-noise.joint_vel_rad_s, noise.joint_vel_rad_s, j)
+        d_g[k] = rng.uniform(-noise.gravity, noise.gravity, 3)
+    noisy = frames(quat, ang_vel + d_ang, q_rel + d_q, dq + d_dq)
+    noisy[:, FRAME_SLICES["projected_gravity"]] += d_g
+    return noisy, clean
 
 
 def add_frame_noise(frames: np.ndarray, noise: NoiseConfig, rng: np.random.Generator) -> np.ndarray:

@@ -415,3 +415,38 @@ def test_split_init_cli_puts_each_episode_on_one_side_and_refuses_to_overwrite(t
     # Only the selection side exists: refused before the training side is written.
     half = ["split-init", str(init), "--train", str(tmp_path / "new_fit"), "--select", str(tmp_path / "select")]
     assert CliRunner().invoke(app, half).exit_code != 0 and not (tmp_path / "new_fit").exists()
+
+
+@pytest.mark.unit
+def test_frames_of_all_envs_at_once_are_each_envs_frame_with_its_own_draws():
+    # The env builds every env's actor (noisy) and critic (clean) frames in one pass; row k must
+    # be noisy_frame / clean_frame of env k with its own generator, drawn in the same order.
+    from policy.observations import clean_frame, frames_batch, noisy_frame
+
+    model = mujoco.MjModel.from_xml_string("""
+<mujoco><worldbody><body><freejoint/><geom size=".1" mass="1"/>
+  <body pos="0 0 .3"><joint type="hinge" axis="1 0 0"/><geom size=".05" mass=".2"/></body>
+  <body pos="0 0 -.3"><joint type="hinge" axis="0 1 0"/><geom size=".05" mass=".2"/></body>
+</body></worldbody></mujoco>""")
+    qpos_adr, dof_adr, default_q = np.array([7, 8]), np.array([6, 7]), np.array([0.1, -0.2])
+    rng = np.random.default_rng(3)
+    datas = []
+    for _ in range(5):
+        d = mujoco.MjData(model)
+        d.qpos[:] = rng.normal(size=model.nq)
+        d.qpos[3:7] /= np.linalg.norm(d.qpos[3:7])
+        d.qvel[:] = rng.normal(size=model.nv)
+        datas.append(d)
+    actions = rng.normal(size=(5, 2))
+    noise = NoiseConfig()
+    qpos, qvel = np.stack([d.qpos for d in datas]), np.stack([d.qvel for d in datas])
+    noisy, clean = frames_batch(qpos, qvel, qpos_adr, dof_adr, default_q, actions, noise,
+                                [np.random.default_rng(10 + k) for k in range(5)])
+    for k, d in enumerate(datas):
+        alone = noisy_frame(d, qpos_adr, dof_adr, default_q, actions[k], noise, np.random.default_rng(10 + k))
+        assert np.array_equal(noisy[k], alone)
+        assert np.array_equal(clean[k], clean_frame(d, qpos_adr, dof_adr, default_q, actions[k]))
+    assert not np.array_equal(noisy, clean)            # the noise is on
+    off = replace(noise, enabled=False)
+    noisy_off, clean_off = frames_batch(qpos, qvel, qpos_adr, dof_adr, default_q, actions, off, [None] * 5)
+    assert np.array_equal(noisy_off, clean_off)
