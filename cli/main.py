@@ -390,6 +390,9 @@ def train_policy_cmd(
         ENV.stage, "--stage", help="1: capsule colliders, random near-default falls; 2: mesh colliders, init set."),
     init_dir: Optional[Path] = typer.Option(None, "--init", help="Stage 2: init-state set (falldata sample-init)."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Checkpoint (model_*.pt) to continue from, e.g. Stage I's."),
+    init_actor: Optional[Path] = typer.Option(
+        None, "--init-actor", help="Start the actor from an exported ONNX (e.g. policy/pretrained/policy.onnx); "
+                                   "fresh critic and optimizer. Not with --resume."),
     iterations: int = typer.Option(
         100, "--iterations", help=f"PPO iterations (one {ENV.episode_steps}-step episode of every env each)."),
     num_envs: int = typer.Option(ENV.num_envs, "--envs", help="Parallel MuJoCo envs."),
@@ -427,7 +430,7 @@ def train_policy_cmd(
     env_config = EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd, reward=replace(ENV.reward, weights=weights))
     result = run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes, env_config=env_config,
-                 ppo=PPOConfig(entropy_coef=entropy_coef))
+                 ppo=PPOConfig(entropy_coef=entropy_coef), init_actor=init_actor)
     typer.echo(f"{result['run_dir']}: {result['iterations_done']} iterations, {result['env_steps']} env steps in "
                f"{result['wall_s']:.0f} s ({result['env_steps_per_s']:.0f}/s); actor: {result['onnx']}")
 

@@ -35,6 +35,42 @@ class BoundedActor(nn.Module):
         return torch.maximum(torch.minimum(self.mlp(self.normalizer(obs)), self.high), self.low)
 
 
+def load_actor_onnx(actor, path: Path) -> dict:
+    """Copy an exported actor's weights (`export_actor`'s ONNX) into an rsl_rl MLPModel `actor`
+    of the same architecture: the MLP exactly, the observation normaliser's mean and std (the
+    graph holds std + eps: eps is taken off again, so the re-exported graph matches to float32
+    rounding). The action-noise std is not in the ONNX and keeps `actor`'s initial value.
+    Returns the ONNX's `training` metadata ({} if none)."""
+    from onnx import numpy_helper
+
+    from falldata.errors import FalldataError
+
+    try:
+        model = onnx.load(str(path))
+    except Exception as err:      # onnx raises several types for a missing or corrupt file
+        raise FalldataError(f"cannot read {path} as ONNX: {err}") from None
+    weights = {init.name: numpy_helper.to_array(init) for init in model.graph.initializer}
+    divisors = [node.input[1] for node in model.graph.node if node.op_type == "Div" and node.input[1] in weights]
+    state = actor.state_dict()
+    wanted = [k for k in state if k.startswith("mlp.")]
+    if "normalizer._mean" not in weights or len(divisors) != 1 or any(
+            f"mlp.{k[4:]}" not in weights or tuple(weights[k].shape) != tuple(state[k].shape) for k in wanted):
+        raise FalldataError(f"{path} is not an actor exported by falldata train-policy with this architecture")
+    with torch.no_grad():
+        for k in wanted:
+            state[k].copy_(torch.from_numpy(np.array(weights[k])))
+        norm = actor.obs_normalizer
+        std = torch.from_numpy(np.array(weights[divisors[0]])) - norm.eps
+        norm._mean.copy_(torch.from_numpy(np.array(weights["normalizer._mean"])))
+        norm._std.copy_(std)
+        norm._var.copy_(std.square())
+        # Samples the statistics stand for: the source run's env steps x 1 observation each, so
+        # that the running statistics move as they would in that run continued.
+        meta = {p.key: json.loads(p.value) for p in model.metadata_props if p.key == "training"}.get("training", {})
+        norm.count.fill_(int(meta.get("env_steps") or 10**6))
+    return meta
+
+
 def export_actor(actor, env, path: Path, training: dict | None = None) -> Path:
     """Write the deterministic actor of an rsl_rl MLPModel to `path` (ONNX, opset 17)."""
     path = Path(path)

@@ -2,7 +2,9 @@
 
 Stage I (`stage=1`): capsule model, Stage I init states sampled in memory. Stage II
 (`stage=2`): full mesh model, an init-state set (`init_dir`, the training split). `resume`
-takes a checkpoint (model_*.pt, e.g. Stage I's last) to continue from. The run folder
+takes a checkpoint (model_*.pt, e.g. Stage I's last) to continue from; `init_actor` instead
+starts the actor from an exported ONNX (e.g. policy/pretrained/policy.onnx, to fine-tune it on
+other states) with a fresh critic and optimizer. The run folder
 holds rsl_rl's TensorBoard events and checkpoints (model_<it>.pt), `config.json` and
 `policy.onnx` (falldata.contracts.protective contract, see policy/export.py), plus the actor
 after every save interval in `curve/policy_<env steps>.onnx` (env steps of this run).
@@ -20,7 +22,7 @@ import torch
 from falldata.errors import FalldataError
 from policy.config import EnvConfig, PPOConfig
 from policy.env import make_env
-from policy.export import export_actor
+from policy.export import export_actor, load_actor_onnx
 from policy.parallel import ProcessFallEnv
 
 #: RUN_DIR/CURVE_DIR/policy_<env steps, 10 digits>.onnx: the actor after every save interval.
@@ -29,7 +31,8 @@ CURVE_DIR = "curve"
 
 def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, resume: Path | None = None,
                  iterations: int = 100, num_envs: int = 64, seed: int = 0, env_config: EnvConfig | None = None,
-                 ppo: PPOConfig = PPOConfig(), workers: int = 1, max_minutes: float | None = None) -> dict:
+                 ppo: PPOConfig = PPOConfig(), workers: int = 1, max_minutes: float | None = None,
+                 init_actor: Path | None = None) -> dict:
     """Train (or continue) the protective policy; returns {"run_dir", "onnx", "checkpoint", ...}.
 
     One iteration = one 40-step episode of every env. `workers` > 1 steps the envs in that
@@ -42,6 +45,10 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
         raise FalldataError(f"stage must be 1 or 2, got {stage}")
     if iterations < 1 or num_envs < 1:
         raise FalldataError("iterations and num_envs must be >= 1")
+    if resume is not None and init_actor is not None:
+        raise FalldataError("give --resume (a checkpoint) or --init-actor (an ONNX actor), not both")
+    if init_actor is not None and not Path(init_actor).is_file():
+        raise FalldataError(f"actor ONNX not found: {init_actor}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     config = replace(env_config or EnvConfig(), stage=stage, num_envs=num_envs, seed=seed)
@@ -57,7 +64,10 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
             raise FalldataError(f"checkpoint not found: {resume}")
         runner.load(str(resume), load_cfg={"actor": True, "critic": True, "optimizer": True}, strict=True)
         runner.current_learning_iteration = 0
+    if init_actor is not None:
+        load_actor_onnx(runner.alg.get_policy(), Path(init_actor))
     info = {"stage": stage, "init_dir": str(init_dir) if init_dir else None, "resume": str(resume) if resume else None,
+            "init_actor": str(init_actor) if init_actor else None,
             "num_envs": num_envs, "seed": seed, "workers": workers, "env": asdict(config), "ppo": asdict(ppo)}
     (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=str))
     start = time.time()

@@ -450,3 +450,64 @@ def test_frames_of_all_envs_at_once_are_each_envs_frame_with_its_own_draws():
     off = replace(noise, enabled=False)
     noisy_off, clean_off = frames_batch(qpos, qvel, qpos_adr, dof_adr, default_q, actions, off, [None] * 5)
     assert np.array_equal(noisy_off, clean_off)
+
+
+def test_an_exported_actor_loads_back_and_acts_the_same(capsule_robot, pool, tmp_path):
+    # train-policy --init-actor: an ONNX actor's weights go back into a fresh rsl_rl actor, whose
+    # own export then gives the same actions (float32 rounding of the folded std + eps aside).
+    import onnxruntime as ort
+    from rsl_rl.models import MLPModel
+
+    from falldata.errors import FalldataError
+    from policy.export import load_actor_onnx
+
+    env = FallEnv(quiet_config(), pool, capsule_robot)
+    obs = env.get_observations()
+
+    def fresh_actor():
+        return MLPModel(obs, {"actor": ["policy"], "critic": ["critic"]}, "actor", 29, hidden_dims=[64, 32, 16],
+                        obs_normalization=True, distribution_cfg={"class_name": "GaussianDistribution"})
+
+    source = fresh_actor()
+    source.update_normalization(obs)
+    torch.manual_seed(0)
+    for p in source.mlp.parameters():
+        p.data.normal_(0.0, 0.5)
+    src_path = export_actor(source, env, tmp_path / "source.onnx", training={"env_steps": 1234})
+    loaded = fresh_actor()
+    assert not torch.equal(loaded.mlp[0].weight, source.mlp[0].weight)
+    meta = load_actor_onnx(loaded, src_path)
+    assert meta["env_steps"] == 1234 and int(loaded.obs_normalizer.count) == 1234
+    for a, b in zip(loaded.mlp.parameters(), source.mlp.parameters()):
+        assert torch.equal(a, b)
+    np.testing.assert_allclose(loaded.obs_normalizer._std.numpy(), source.obs_normalizer._std.numpy(), rtol=1e-6, atol=1e-6)
+    again = export_actor(loaded, env, tmp_path / "again.onnx")
+    x = obs["policy"].numpy()
+    run = lambda p: ort.InferenceSession(str(p)).run(None, {"obs": x})[0]      # noqa: E731
+    np.testing.assert_allclose(run(again), run(src_path), rtol=1e-5, atol=1e-5)
+    wrong = MLPModel(obs, {"actor": ["policy"], "critic": ["critic"]}, "actor", 29, hidden_dims=[32, 32],
+                     obs_normalization=True, distribution_cfg={"class_name": "GaussianDistribution"})
+    with pytest.raises(FalldataError, match="architecture"):
+        load_actor_onnx(wrong, src_path)
+
+
+def test_train_policy_cli_starts_from_an_onnx_actor_and_refuses_it_with_resume(tmp_path):
+    import onnx
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    first = tmp_path / "first"
+    args = ["train-policy", "--stage", "1", "--iterations", "1", "--envs", "2"]
+    assert CliRunner().invoke(app, args + ["--out", str(first)]).exit_code == 0
+    second = tmp_path / "second"
+    result = CliRunner().invoke(app, args + ["--out", str(second), "--init-actor", str(first / "policy.onnx")])
+    assert result.exit_code == 0, result.output
+    assert json.loads((second / "config.json").read_text())["init_actor"] == str(first / "policy.onnx")
+    # One PPO iteration from the loaded actor moves its weights a little, not from a random start.
+    w = lambda p: {i.name: onnx.numpy_helper.to_array(i) for i in onnx.load(str(p)).graph.initializer}  # noqa: E731
+    a, b = w(first / "policy.onnx"), w(second / "policy.onnx")
+    assert np.abs(a["mlp.0.weight"] - b["mlp.0.weight"]).max() < 0.05
+    both = CliRunner().invoke(app, args + ["--out", str(tmp_path / "both"), "--init-actor", str(first / "policy.onnx"),
+                                           "--resume", str(first / "final.pt")])
+    assert both.exit_code != 0 and "not both" in both.output
