@@ -52,8 +52,8 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=1, help="Evaluate every K-th checkpoint of each run (and its last).")
     parser.add_argument("--limit", type=int, default=None, help="Only the first N states.")
     parser.add_argument("--workers", type=int, default=None)
-    parser.add_argument("--after-steps", type=int, default=0,
-                        help="Only checkpoints past this many cumulative env steps (extend an earlier curve).")
+    parser.add_argument("--after-steps", type=int, default=-1,
+                        help="Only checkpoints past this many cumulative env steps (extend an earlier curve; default: all, a 0-step actor included).")
     args = parser.parse_args()
 
     points = [p for p in checkpoints(args.runs, max(1, args.every)) if p[0] > args.after_steps]
