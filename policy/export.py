@@ -53,8 +53,9 @@ def load_actor_onnx(actor, path: Path) -> dict:
     divisors = [node.input[1] for node in model.graph.node if node.op_type == "Div" and node.input[1] in weights]
     state = actor.state_dict()
     wanted = [k for k in state if k.startswith("mlp.")]
-    if "normalizer._mean" not in weights or len(divisors) != 1 or any(
-            f"mlp.{k[4:]}" not in weights or tuple(weights[k].shape) != tuple(state[k].shape) for k in wanted):
+    layers = {k for k in weights if k.startswith("mlp.")}
+    if "normalizer._mean" not in weights or len(divisors) != 1 or layers != set(wanted) or any(
+            tuple(weights[k].shape) != tuple(state[k].shape) for k in wanted):
         raise FalldataError(f"{path} is not an actor exported by falldata train-policy with this architecture")
     with torch.no_grad():
         for k in wanted:

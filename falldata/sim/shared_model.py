@@ -6,7 +6,8 @@ gains) touch a few small arrays, but a model copy per env is 80 MB, and MuJoCo's
 (bench/engine.py (f), falling states): the caches then hold 64 models' meshes and tables.
 `SharedModel` keeps one model and, per simulation, its own values of the named fields;
 `use(k)` writes simulation k's values in before it steps (skipping the fields whose values
-are already there: most simulations hold the model's own values of most fields), which gives the numbers a model copy holding those values gives, to the bit
+are already there: most simulations hold the model's own values of most fields), which
+gives the numbers a model copy holding those values gives, to the bit
 (tests/sim/test_shared_model.py). The fields are what mujoco.batch's `expand()` would make
 per-simulation; the rest of the model is shared.
 """
