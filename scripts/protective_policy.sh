@@ -75,21 +75,7 @@ if has curvetau; then
   "$PY" scripts/policy_curve.py "$OUT/init_select" "${RUNS[@]}" "$OUT/runs/t3" "$OUT/runs/t4" \
     --out "$OUT/curve_select_tau" --every 3 \
     --after-steps "$("$PY" -c "import re,sys,pathlib;print(sum(max(int(re.search(r'(\d{10})',p.name).group(1)) for p in pathlib.Path(r,'curve').glob('policy_*.onnx')) for r in sys.argv[1:])-1)" "${RUNS[@]}")"
-  "$PY" - "$OUT" <<'PYEOF'
-import csv, shutil, sys
-out = sys.argv[1]
-rows = list(csv.DictReader(open(f"{out}/curve_select_tau/curve.csv")))
-score = lambda r: (float(r["max_joint_torque_nm"]) / float(r["damping_max_joint_torque_nm"])
-                   + float(r["max_contact_force_n"]) / float(r["damping_max_contact_force_n"]))
-before, tau_rows = rows[0], [r for r in rows if r["run"] in ("t3", "t4")]
-legal = [r for r in tau_rows if float(r["illegal_contact"]) <= 0.10]
-pick = min(legal or tau_rows, key=score)
-print(f"before: {before['onnx']} score {score(before):.4f}; pick: {pick['onnx']} at {pick['env_steps']} env steps, "
-      f"score {score(pick):.4f}, tau {pick['max_joint_torque_nm']}, f_contact {pick['max_contact_force_n']}")
-if score(pick) < score(before):
-    shutil.copy(pick["onnx"], f"{out}/chosen.onnx")
-    print("chosen.onnx <- the pick")
-PYEOF
+  "$PY" scripts/pick_actor.py "$OUT/curve_select_tau/curve.csv" --runs t3 t4 --out "$OUT/chosen.onnx" --only-if-better
 fi
 if has curve; then
   # Selection states: these choose the checkpoint, by a rule fixed before training: the lowest

@@ -47,19 +47,7 @@ if has select; then
   mkdir -p "$OUT/runs/shipped/curve"            # the shipped actor as the curve's first point
   cp "$SHIPPED" "$OUT/runs/shipped/curve/policy_0000000000.onnx"
   "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "$OUT/runs/ft" --out "$OUT/curve_select" --every 3
-  "$PY" - "$OUT" <<'PYEOF'
-import csv, shutil, sys
-out = sys.argv[1]
-rows = list(csv.DictReader(open(f"{out}/curve_select/curve.csv")))
-score = lambda r: (float(r["max_joint_torque_nm"]) / float(r["damping_max_joint_torque_nm"])
-                   + float(r["max_contact_force_n"]) / float(r["damping_max_contact_force_n"]))
-shipped, tuned = rows[0], [r for r in rows if r["run"] == "ft"]
-legal = [r for r in tuned if float(r["illegal_contact"]) <= 0.10]
-pick = min(legal or tuned, key=score)
-print(f"shipped: score {score(shipped):.4f}; pick: {pick['onnx']} at {pick['env_steps']} env steps, score {score(pick):.4f}")
-shutil.copy(pick["onnx"], f"{out}/pick.onnx")
-print("the pick scores below the shipped actor" if score(pick) < score(shipped) else "the shipped actor scores lower")
-PYEOF
+  "$PY" scripts/pick_actor.py "$OUT/curve_select/curve.csv" --runs ft --out "$OUT/pick.onnx"
 fi
 if has heldout; then
   "$FD" eval-damage "$OUT/init_heldout_first" --controller damping --controller "$OUT/pick.onnx" \
