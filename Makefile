@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml Makefile
 	$(PIP) install -q --no-deps holosoma-inference==0.1.3
 	# pip then lists holosoma's missing runtime deps as conflicts: expected, so those lines are
 	# filtered out (every other line and pip's exit status are kept).
-	set -o pipefail; $(PIP) install -q -e '.[test,ray]' 2>&1 | awk -f scripts/drop_holosoma_conflicts.awk
+	set -o pipefail; $(PIP) install -q -e '.[test,ray,gpu]' 2>&1 | awk -f scripts/drop_holosoma_conflicts.awk
 	touch $(STAMP)
 
 demo: install

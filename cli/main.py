@@ -410,6 +410,10 @@ def train_policy_cmd(
     entropy_coef: float = typer.Option(
         PPOConfig.entropy_coef, "--entropy-coef", min=0.0,
         help="PPO entropy bonus (>= 0): lower lets the policy's action noise shrink."),
+    backend: str = typer.Option(
+        ENV.backend, "--backend",
+        help="Physics: cpu (MuJoCo on CPU threads) or warp (MuJoCo Warp on the GPU when there is one, "
+             "else Warp's CPU device; needs pip install 'falldata[gpu]'; one process, PPO on that device)."),
 ) -> None:
     """Train the protective policy with PPO (rsl_rl, asymmetric actor-critic) and export its ONNX actor."""
     from dataclasses import replace
@@ -427,7 +431,10 @@ def train_policy_cmd(
         except ValueError:
             fail(f"--reward-weight wants NAME=NUMBER, got {item!r}")
     weights = run(reward_weights, overrides)
-    env_config = EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd, reward=replace(ENV.reward, weights=weights))
+    if backend not in ("cpu", "warp"):
+        fail(f"--backend must be cpu or warp, got {backend!r}")
+    env_config = EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd, reward=replace(ENV.reward, weights=weights),
+                           backend=backend)
     result = run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes, env_config=env_config,
                  ppo=PPOConfig(entropy_coef=entropy_coef), init_actor=init_actor)

@@ -136,6 +136,9 @@ class EnvConfig:
     stored_history_prob: float = 0.5
     threads: int = 2                                # worker threads stepping env chunks (mj_step drops the GIL)
     seed: int = 0
+    #: Physics engine: "cpu" (MuJoCo, `threads` threads) or "warp" (MuJoCo Warp on the default
+    #: Warp device, CUDA when present: policy.warp_env; needs the `falldata[gpu]` extra).
+    backend: str = "cpu"
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)

@@ -26,7 +26,6 @@ import copy
 from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Sequence
 from dataclasses import asdict
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -45,15 +44,14 @@ from falldata.sim.robot import ROOT_BODY, SUBSTEPS, RobotModel
 from falldata.sim.shared_model import SharedModel
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from policy.config import EnvConfig
-from policy.init_sets import InitPool, pool_from_set, stage_one_pool
+from policy.init_sets import InitPool
 from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, frames_batch, noisy_frame
 from policy.randomization import RANDOMIZED_MODEL_FIELDS, apply_randomization, sample_randomization
 from policy.rewards import (
-    IMPACT_TERMS, REWARD_TERMS, ControlSample, impact_penalties, measure_captured_substeps, regulation_penalties,
+    IMPACT_TERMS, REWARD_TERMS, ControlSample, SubstepSample, impact_penalties, measure_captured_substeps, regulation_penalties,
     reward_spec,
     weight_vector,
 )
-from policy.scene import stage_robot
 from policy.vulnerability import contact_parts
 
 #: Model fields that factor edits (the simulator's list) or domain randomisation write; restored at every reset.
@@ -137,6 +135,13 @@ class FallEnv:
         self.episode_illegal = np.zeros(n, dtype=bool)
         self.diverged = np.zeros(n, dtype=bool)
         self._finished = {"max_contact_force_n": 0.0, "illegal_contact": 0.0}
+        self._init_physics()
+        self.reset_envs(np.arange(n))
+
+    # -- the physics engine (MuJoCo on CPU threads here; policy.warp_env replaces these four) -----
+    def _init_physics(self) -> None:
+        n, config, robot = self.num_envs, self.config, self.robot
+        self.datas = [mujoco.MjData(robot.model) for _ in range(n)]
         self._pool = ThreadPoolExecutor(config.threads) if config.threads > 1 else None
         self._chunks = np.array_split(np.arange(n), max(1, config.threads))
         # MuJoCo steps each thread's envs on one model holding the env's own values of
@@ -148,7 +153,34 @@ class FallEnv:
             for k in chunk:
                 self._shared_of[k] = model
         self.models = EnvModels(self._shared_of)
-        self.reset_envs(np.arange(n))
+
+    def _load_env(self, k: int, model: mujoco.MjModel, state: np.ndarray) -> mujoco.MjData:
+        """Env k steps with `model`'s MODEL_FIELDS and starts from `state` (PHYSICS_STATE_SPEC);
+        returns an MjData holding that state after mj_forward (for the first frames)."""
+        data = self.datas[k]
+        self._shared_of[k].load_from(k, model)           # env k steps with these values from now on
+        mujoco.mj_resetData(model, data)
+        mujoco.mj_setState(model, data, state, PHYSICS_STATE_SPEC)
+        mujoco.mj_forward(model, data)
+        return data
+
+    def _current_q(self) -> np.ndarray:
+        """[N, J] joint positions now."""
+        return np.stack([d.qpos[self.robot.qpos_adr] for d in self.datas])
+
+    def _physics_step(self, targets: np.ndarray) -> tuple[list[SubstepSample], np.ndarray, np.ndarray, np.ndarray]:
+        """Hold PD targets [N, J] over the substeps: (a SubstepSample of all envs per substep,
+        qpos [N, nq], qvel [N, nv], the root body's subtree CoM [N, 3] of the last substep)."""
+        n = self.num_envs
+        for data, target in zip(self.datas, targets):
+            data.ctrl[self.ids] = target
+        captured: list[list] = [[None] * n for _ in range(SUBSTEPS)]
+        self._parallel(lambda k: self._step_physics(k, captured), np.arange(n))
+        samples = [measure_captured_substeps(self.robot.model, substep, self.spec) for substep in captured]
+        qpos = np.stack([d.qpos for d in self.datas])
+        qvel = np.stack([d.qvel for d in self.datas])
+        com = np.stack([d.subtree_com[self.root_body] for d in self.datas])
+        return samples, qpos, qvel, com
 
     # -- plumbing -------------------------------------------------------------------------------
     def _parallel(self, fn, envs) -> None:
@@ -172,7 +204,7 @@ class FallEnv:
             self._reset_env(int(k))
 
     def _reset_env(self, k: int, index: int | None = None) -> None:
-        rng, model, data = self.rngs[k], self._scratch, self.datas[k]
+        rng, model = self.rngs[k], self._scratch
         index = int(rng.integers(len(self.pool))) if index is None else index
         self.init_index[k] = index
         for f, value in self._pristine.items():
@@ -189,10 +221,7 @@ class FallEnv:
         scale = self.pool.gain_scale(index)
         apply_pd_gains(model, self.ids, PdCommand(self.default_q, self.kp * r.kp_scale * scale.stiffness,
                                                   self.kd * r.kd_scale * scale.damping))
-        self._shared_of[k].load_from(k, model)           # env k steps with these values from now on
-        mujoco.mj_resetData(model, data)
-        mujoco.mj_setState(model, data, self.pool.physics_state[index], PHYSICS_STATE_SPEC)
-        mujoco.mj_forward(model, data)
+        data = self._load_env(k, model, self.pool.physics_state[index])
         zero = np.zeros(self.num_actions)
         if rng.random() < self.config.stored_history_prob:
             stored = self.pool.actor_history[index]
@@ -204,7 +233,7 @@ class FallEnv:
                                           self.config.noise, rng)
         self.last_action[k] = 0.0
         self.prev_dq[k] = data.qvel[self.robot.dof_adr]
-        self.extras_obs[k] = critic_extras(data, self.root_body, 0.0)
+        self.extras_obs[k] = critic_extras(data.qpos, data.qvel, data.subtree_com[self.root_body], 0.0)
         self.episode_peak_force[k] = 0.0
         self.episode_illegal[k] = False
         self.episode_length_buf[k] = 0
@@ -229,22 +258,15 @@ class FallEnv:
         regulation terms once per step, as arrays over envs.
         """
         robot, n = self.robot, self.num_envs
-        q = np.stack([d.qpos[robot.qpos_adr] for d in self.datas])
-        targets = bound_targets(self.default_q + self.config.action_scale * actions, q,
+        targets = bound_targets(self.default_q + self.config.action_scale * actions, self._current_q(),
                                 robot.joint_range, self.velocity_limit)
-        for data, target in zip(self.datas, targets):
-            data.ctrl[self.ids] = target
         impact = np.zeros((n, N_IMPACT))
-        captured: list[list] = [[None] * n for _ in range(SUBSTEPS)]
-        self._parallel(lambda k: self._step_physics(k, captured), np.arange(n))
-        for substep in captured:
-            sample = measure_captured_substeps(robot.model, substep, self.spec)
+        samples, qpos, qvel, com = self._physics_step(targets)
+        for sample in samples:
             np.maximum(impact, impact_penalties(sample, self.spec), out=impact)
             # fmax/where: a diverged env's NaN forces do not enter the episode statistics.
             np.fmax(self.episode_peak_force, sample.part_force_n.max(axis=1, initial=0.0), out=self.episode_peak_force)
             self.episode_illegal |= (sample.part_active & self.high_parts).any(axis=1)
-        qpos = np.stack([d.qpos for d in self.datas])
-        qvel = np.stack([d.qvel for d in self.datas])
         self.diverged[:] = ~(np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1))
         q, dq = qpos[:, robot.qpos_adr], qvel[:, robot.dof_adr]
         control = ControlSample(q, dq, (dq - self.prev_dq) / CONTROL_DT_S, actions, self.last_action)
@@ -262,8 +284,7 @@ class FallEnv:
                                     actions[live], self.config.noise, [self.rngs[k] for k in live])
         self.history[live, -1] = noisy
         self.clean_history[live, -1] = clean
-        for k in live:
-            self.extras_obs[k] = critic_extras(self.datas[k], self.root_body, float(progress[k]))
+        self.extras_obs[live] = critic_extras(qpos[live], qvel[live], com[live], progress[live, None])
 
     def bounded_action(self, actions: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(actions, dtype=np.float64), self.action_low, self.action_high)
@@ -297,16 +318,3 @@ class FallEnv:
         critic = torch.as_tensor(np.concatenate([self.clean_history.reshape(n, -1), self.extras_obs], axis=1),
                                  dtype=torch.float32)
         return TensorDict({"policy": policy, "critic": critic}, batch_size=[n])
-
-
-def make_env(config: EnvConfig, init_dir: Path | None, work_dir: Path, stage_one_states: int = 4096) -> FallEnv:
-    """A FallEnv on `config.stage`'s scene: stage 2 from the init-state set `init_dir`,
-    stage 1 from `stage_one_states` random near-default states."""
-    robot = stage_robot(config.stage, work_dir)
-    if config.stage == 2:
-        if init_dir is None:
-            raise FalldataError("stage 2 trains from an init-state set: give init_dir")
-        pool = pool_from_set(init_dir)
-    else:
-        pool = stage_one_pool(robot, stage_one_states, config.seed, default_joint_pos(robot))
-    return FallEnv(config, pool, robot)

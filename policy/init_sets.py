@@ -47,6 +47,13 @@ class InitPool:
         """What the policy's kp / kd are multiplied by from state `index` on (dynamics mismatch)."""
         return NO_GAIN_SCALE if self.gain_scales is None else self.gain_scales[index]
 
+    def subset(self, rows: np.ndarray) -> "InitPool":
+        """The pool of states `rows` (in that order)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        return InitPool(self.physics_state[rows], self.actor_history[rows], [self.factors_json[r] for r in rows],
+                        self.time_s[rows], self.episode_index[rows],
+                        None if self.gain_scales is None else [self.gain_scales[r] for r in rows])
+
 
 def stage_one_pool(robot: RobotModel, n_states: int, seed: int, default_joint_pos: np.ndarray,
                    config: StageOneConfig = StageOneConfig(), validity: ValidityConfig = ValidityConfig()) -> InitPool:

@@ -84,5 +84,9 @@ def add_frame_noise(frames: np.ndarray, noise: NoiseConfig, rng: np.random.Gener
     return out
 
 
-def critic_extras(data: mujoco.MjData, root_body: int, progress: float) -> np.ndarray:
-    return np.concatenate([data.qpos[0:3], data.qvel[0:3], data.subtree_com[root_body], [progress]])
+def critic_extras(qpos: np.ndarray, qvel: np.ndarray, root_com: np.ndarray, progress) -> np.ndarray:
+    """The critic's privileged extras [..., 10]: root position, root linear velocity, the root
+    body's subtree CoM (world frame) and episode progress, from qpos [..., nq], qvel [..., nv],
+    root_com [..., 3] and progress (a float, or [..., 1])."""
+    progress = np.broadcast_to(np.asarray(progress, dtype=np.float64), (*root_com.shape[:-1], 1))
+    return np.concatenate([qpos[..., 0:3], qvel[..., 0:3], root_com, progress], axis=-1)

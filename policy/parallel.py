@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from policy.env import make_env
+from policy.make_env import make_env
 
 
 def _worker(conn, config, init_dir, work_dir) -> None:

@@ -21,7 +21,7 @@ import torch
 
 from falldata.errors import FalldataError
 from policy.config import EnvConfig, PPOConfig
-from policy.env import make_env
+from policy.make_env import make_env
 from policy.export import export_actor, load_actor_onnx
 from policy.parallel import ProcessFallEnv
 
@@ -53,12 +53,14 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
     out_dir.mkdir(parents=True, exist_ok=True)
     config = replace(env_config or EnvConfig(), stage=stage, num_envs=num_envs, seed=seed)
     torch.manual_seed(seed)
+    if workers > 1 and config.backend != "cpu":
+        raise FalldataError(f"--workers {workers}: the {config.backend} backend steps every env in one process")
     if workers > 1:
         env = ProcessFallEnv(config, init_dir, out_dir, workers)
     else:
         env = make_env(config, init_dir, out_dir)
     train_cfg = ppo.train_cfg(config.episode_steps, run_name=f"stage{stage}")
-    runner = OnPolicyRunner(env, train_cfg, log_dir=str(out_dir), device="cpu")
+    runner = OnPolicyRunner(env, train_cfg, log_dir=str(out_dir), device=str(env.device))
     if resume is not None:
         if not Path(resume).is_file():
             raise FalldataError(f"checkpoint not found: {resume}")
