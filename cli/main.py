@@ -96,6 +96,14 @@ def generate(
     executor: str = typer.Option("process", "--executor", help="process (local workers) or ray (one task per shard)."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: start a local Ray)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    backend: str = typer.Option(
+        "cpu", "--backend",
+        help="Physics: cpu (MuJoCo, float64, bit-reproducible) or warp (MuJoCo Warp on the GPU when there is "
+             "one, float32; one process; heightfield foot trips still run on the CPU; needs "
+             "pip install 'falldata[gpu]')."),
+    warp_worlds: Optional[int] = typer.Option(
+        None, "--warp-worlds", min=1,
+        help="--backend warp: simulations stepped together (default 1024 on a GPU, 16 on Warp's CPU device)."),
 ) -> None:
     from falldata.generate import generate_dataset
 
@@ -109,7 +117,7 @@ def generate(
         factor_settings=factor_settings, episodes_per_shard=shard_size, progress=progress and sys.stderr.isatty(),
         episode_config=EpisodeConfig(post_impact_s=post_impact_s, recovery_window_s=recovery_window_s,
                                      command_resample_s=command_resample_s),
-        executor=executor, ray_address=address, record=record,
+        executor=executor, ray_address=address, record=record, backend=backend, warp_worlds=warp_worlds,
     )
     print_summary(summary)
     if mcap:

@@ -31,6 +31,11 @@ from falldata.contracts.walking import NominalPolicy
 from falldata.sim.robot import build_robot
 
 EXECUTORS = ("process", "ray")
+BACKENDS = ("cpu", "warp")
+#: Default Warp worlds: on a CUDA device (thousands keep a data-centre GPU busy; each world's
+#: host mirror is ~1.4 MB of MjData plus its frame buffers), and on Warp's CPU device.
+WARP_WORLDS_GPU = 1024
+WARP_WORLDS_CPU = 16
 
 
 @dataclass
@@ -103,6 +108,8 @@ def generate_dataset(
     filesystem: pafs.FileSystem | None = None,
     record: str = "full",
     log: Callable[[str], None] | None = None,
+    backend: str = "cpu",
+    warp_worlds: int | None = None,
 ) -> GenerateSummary:
     """Generate (or resume) a dataset until `episodes` episodes or `falls` falls exist.
 
@@ -113,6 +120,18 @@ def generate_dataset(
     """
     target = _validate_options(episodes, falls, max_factors, workers, episodes_per_shard, episode_config, executor)
     check_record_profile(record)
+    if backend not in BACKENDS:
+        raise FalldataError(f"--backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "warp":
+        from falldata.sim.warp_engine import default_device
+
+        if executor == "ray" or (workers is not None and workers > 1):
+            raise FalldataError("--backend warp runs in one process (the device steps every world): "
+                                "no --executor ray or --workers > 1")
+        if warp_worlds is None:
+            warp_worlds = WARP_WORLDS_GPU if default_device() != "cpu" else WARP_WORLDS_CPU
+        if warp_worlds < 1:
+            raise FalldataError("--warp-worlds must be positive")
     workers = workers or os.cpu_count() or 1
     if executor == "ray":
         RayExecutor.import_ray()
@@ -130,7 +149,7 @@ def generate_dataset(
         seed=seed, max_factors=max_factors, policy=policy, policy_sha256=pol.contract.sha256,
         robot_sha256=robot.model_sha256, factor_table=table.to_json(), episodes_per_shard=episodes_per_shard,
         episode=episode_config, training_noise=dict(pol.contract.training_noise or {}),
-        factor_settings=settings, record=record,
+        factor_settings=settings, record=record, backend=backend,
     )
     features = recorded_features(robot, record)
     key = "falls" if falls is not None else "episodes"
@@ -164,7 +183,8 @@ def generate_dataset(
             yield next_shard, episodes
             next_shard += 1
 
-    setup = WorkerSetup(policy=policy, robot_xml=robot_xml, config=config, n_envs=min(episodes_per_shard, 16))
+    setup = WorkerSetup(policy=policy, robot_xml=robot_xml, config=config, n_envs=min(episodes_per_shard, 16),
+                        warp_worlds=warp_worlds or 0)
     try:
         run_shards(setup, next_shards, writer.add, on_episode, workers, executor, ray_address)
     finally:

@@ -105,7 +105,8 @@ class WarpFallEnv(FallEnv):
         # below the floor, where nothing reaches them); anything else must equal the engine's.
         model.geom_contype[self._slots] = 1
         model.geom_conaffinity[self._slots] = 1
-        self._pending[k] = ({f: getattr(model, f).copy() for f in WARP_WORLD_FIELDS + SHARED_ONLY_FIELDS},
+        self.engine.check_shared(model)
+        self._pending[k] = ({f: getattr(model, f).copy() for f in WARP_WORLD_FIELDS},
                             data.qpos.copy(), data.qvel.copy())
         self._qpos[k], self._qvel[k] = data.qpos, data.qvel
         return data
@@ -119,8 +120,7 @@ class WarpFallEnv(FallEnv):
         if not self._pending:
             return
         worlds = sorted(self._pending)
-        fields = [_FieldValues(self._pending[k][0]) for k in worlds]
-        self.engine.set_world_model(worlds, fields)
+        self.engine.set_world_model(worlds, [self._pending[k][0] for k in worlds])
         self.engine.set_state(worlds, np.stack([self._pending[k][1] for k in worlds]),
                               np.stack([self._pending[k][2] for k in worlds]))
         self._pending.clear()
@@ -163,10 +163,3 @@ def contacts_of(local_force: np.ndarray, frame: np.ndarray, geom: np.ndarray, wo
     world_force = np.einsum("ki,kij->kj", local, frame.astype(np.float64).reshape(-1, 3, 3))
     return ContactSet(geom=geom.astype(np.int64), force_world_n=world_force, normal_force_n=local[:, 0],
                       sim=world.astype(np.int64))
-
-
-class _FieldValues:
-    """Attribute access to a dict of field values (what WarpEngine.set_world_model reads)."""
-
-    def __init__(self, values: dict):
-        self.__dict__.update(values)

@@ -45,6 +45,8 @@ class GenerateConfig:
     factor_settings: dict = field(default_factory=dict)
     #: Recording profile (falldata.sim.columns.RECORD_PROFILES): which frame columns are stored.
     record: str = "full"
+    #: Physics engine: "cpu" (MuJoCo) or "warp" (MuJoCo Warp, float32: falldata.sim.warp_simulator).
+    backend: str = "cpu"
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -69,6 +71,8 @@ class GenerateConfig:
         payload.pop("policy")
         if payload["record"] == "full":
             payload.pop("record")     # full datasets written before profiles existed keep their hash
+        if payload["backend"] == "cpu":
+            payload.pop("backend")    # and those written before the Warp backend existed
         payload["falldata_version"] = __version__
         payload["factor_configs"] = self.factor_configs()
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -31,6 +31,9 @@ class WorkerSetup:
     #: None, or a picklable spec whose `build(robot, policy)` returns the simulator's ActionHook
     #: (built in the worker: ONNX sessions do not pickle), e.g. falldata.protect.closed_loop.Protection.
     action_hook: Any = None
+    #: Worlds of the Warp simulator (config.backend "warp"); n_envs is then the CPU simulator's,
+    #: which runs the heightfield foot trips MuJoCo Warp cannot hold.
+    warp_worlds: int = 0
 
 
 _CACHE: dict = {}
@@ -54,6 +57,10 @@ def _simulator(setup: WorkerSetup):
         hook = setup.action_hook.build(robot, policy) if setup.action_hook is not None else None
         _CACHE.update(setup=setup, policy=policy, table=table_from_json(setup.config.factor_table),
                       sim=FallSimulator(robot, policy, setup.config, setup.n_envs, hook=hook))
+        if setup.config.backend == "warp":
+            from falldata.sim.warp_simulator import WarpFallSimulator
+
+            _CACHE["warp_sim"] = WarpFallSimulator(robot, policy, setup.config, setup.warp_worlds)
     return _CACHE
 
 
@@ -177,11 +184,46 @@ class RayExecutor:
             self.ray.shutdown()
 
 
+class WarpExecutor:
+    """Many shards at a time in this process: their episodes on the Warp simulator's worlds
+    (four episodes per world queued, so that worlds refill as episodes end), the heightfield
+    foot trips among them on the CPU simulator; then each shard is delivered whole."""
+
+    def __init__(self, setup: WorkerSetup, on_episode: Callable[[bool], None]):
+        self.setup, self.on_episode = setup, on_episode
+
+    def run(self, next_shards, deliver) -> None:
+        from falldata.sim.warp_simulator import warp_specs_and_cpu_specs
+
+        cache = _simulator(self.setup)
+        config = self.setup.config
+        capacity = max(1, -(-4 * self.setup.warp_worlds // config.episodes_per_shard))
+
+        def report(result) -> None:
+            self.on_episode(bool(result.fell))
+
+        while tasks := list(next_shards(capacity)):
+            specs = {shard: [sample_episode(config, cache["table"], cache["policy"].contract.command_ranges, i)
+                             for i in shard_episode_ids(shard, config.episodes_per_shard, limit)]
+                     for shard, limit in tasks}
+            on_warp, on_cpu = warp_specs_and_cpu_specs([s for shard in specs.values() for s in shard])
+            results = {r.spec.episode_index: r for r in cache["warp_sim"].run(on_warp, on_episode=report)}
+            results.update({r.spec.episode_index: r for r in cache["sim"].run(on_cpu, on_episode=report)})
+            for shard, shard_specs in specs.items():
+                deliver(shard, [results[s.episode_index] for s in shard_specs])
+
+    def close(self) -> None:
+        pass
+
+
 def run_shards(setup: WorkerSetup, next_shards, deliver, on_episode: Callable[[bool], None], workers: int,
                executor: str = "process", ray_address: str | None = None) -> None:
     """Simulate the (shard, episode limit) tasks `next_shards(capacity)` hands out and `deliver`
-    each (shard_index, results): on Ray, in this process (workers=1) or in `workers` processes."""
-    if executor == "ray":
+    each (shard_index, results): on Ray, in this process (workers=1) or in `workers` processes;
+    on MuJoCo Warp (config.backend "warp") in this process, many shards at once."""
+    if setup.config.backend == "warp":
+        runner = WarpExecutor(setup, on_episode)
+    elif executor == "ray":
         runner = RayExecutor(setup, ray_address, on_episode)
     elif workers == 1:
         runner = InlineExecutor(setup, on_episode)

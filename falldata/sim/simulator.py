@@ -133,7 +133,8 @@ def _norm3(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
 class _Batch:
     """Storage shared by lockstep envs: one row per slot, so per-step work runs once for all."""
 
-    def __init__(self, robot: RobotModel, features: dict[str, Feature], max_steps: int, n_slots: int):
+    def __init__(self, robot: RobotModel, features: dict[str, Feature], max_steps: int, n_slots: int,
+                 shared: bool = True):
         model = robot.model
         self.robot = robot
         self.buffers = {name: np.zeros((n_slots, max_steps, *f.shape), dtype=f.dtype) for name, f in features.items()}
@@ -163,7 +164,7 @@ class _Batch:
         ]
         # The one model every slot steps on, holding the slot's own MUTABLE_MODEL_FIELDS
         # (its episode's factor edits) while it steps: one model in the CPU caches.
-        self.shared = SharedModel(model, n_slots, MUTABLE_MODEL_FIELDS) if n_slots > 1 else None
+        self.shared = SharedModel(model, n_slots, MUTABLE_MODEL_FIELDS) if n_slots > 1 and shared else None
 
 
 class SimEnv:
@@ -173,13 +174,15 @@ class SimEnv:
     """
 
     def __init__(self, robot: RobotModel, config: GenerateConfig, features, max_steps: int,
-                 batch: _Batch | None = None, slot: int = 0):
+                 batch: _Batch | None = None, slot: int = 0, model: mujoco.MjModel | None = None):
+        """`model`: the MjModel this env edits and forwards on (default: a copy of its own; the
+        Warp simulator passes one host model shared by all its envs, see falldata.sim.warp_simulator)."""
         if batch is None:
             batch, slot = _Batch(robot, features, max_steps, 1), 0
         self.robot = robot
         self.config = config
         self.batch, self.slot = batch, slot
-        self._model = copy.deepcopy(robot.model)
+        self._model = copy.deepcopy(robot.model) if model is None else model
         self._model_exposed = False                # `model` was handed out: reload its fields every step
         self._fields_stale = True                  # the shared model's values for this slot lag `_model`
         self._model_replaced = False               # `model` was set from outside: step on it directly
@@ -358,20 +361,24 @@ class SimEnv:
             sim_step += 1
         self.sim_step = sim_step
 
-    def _open_contact(self) -> None:
-        """Open a confirmation window for the first non-foot body (and geom) touching the world now."""
+    def _open_contact(self, sensordata: np.ndarray | None = None, contact_pairs=None) -> None:
+        """Open a confirmation window for the first non-foot body (and geom) touching the world now
+        (`sensordata` and the contacts' (geom1, geom2) pairs of this sim step: MjData's by default)."""
         robot, d = self.robot, self.data
-        rows = self.nonfoot_rows[d.sensordata[self.nonfoot_found_adr] > 0]
-        forces = np.linalg.norm(d.sensordata[robot.body_contact_adr[rows, 1:4]], axis=1)
+        sensordata = d.sensordata if sensordata is None else sensordata
+        rows = self.nonfoot_rows[sensordata[self.nonfoot_found_adr] > 0]
+        forces = np.linalg.norm(sensordata[robot.body_contact_adr[rows, 1:4]], axis=1)
         row = int(rows[int(np.argmax(forces))])
-        geom = self._ground_geom_of(int(robot.body_ids[row]))
+        geom = self._ground_geom_of(int(robot.body_ids[row]), contact_pairs)
         self.falls.open(self.sim_step, SIM_DT_S, robot.body_names[row], geom)
         self._watch_contact = False
 
-    def _ground_geom_of(self, body_id: int) -> str | None:
+    def _ground_geom_of(self, body_id: int, contact_pairs=None) -> str | None:
         """Name of the first geom of `body_id` in contact with a world geom now (None if none)."""
         d, bodyid = self.data, self._model.geom_bodyid
-        for g1, g2 in zip(d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]):
+        if contact_pairs is None:
+            contact_pairs = zip(d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon])
+        for g1, g2 in contact_pairs:
             for mine, other in ((int(g1), int(g2)), (int(g2), int(g1))):
                 if bodyid[mine] == body_id and bodyid[other] == 0:
                     return self.robot.geom_names[mine] or f"geom_{mine}"
@@ -488,11 +495,26 @@ def _observe_batch(envs: Sequence[SimEnv], sel, phase: np.ndarray, out: np.ndarr
     B["observation.policy_input"][rows] = out
 
 
+def step_physics_serial(envs: Sequence[SimEnv], targets: np.ndarray) -> None:
+    """Each env's control step on MuJoCo's CPU step, one env after another: its PD target
+    [J] queued behind its latency, its substeps run with sensors and cfrc_int kept in the
+    batch's substep rows, and its qpos / qvel / ctrl copied into the batch's rows."""
+    batch = envs[0].batch
+    Q, V, C = batch.qpos, batch.qvel, batch.ctrl
+    for env, target in zip(envs, targets):
+        env._queue_and_step(target)
+        slot = env.slot
+        Q[slot] = env._qpos
+        V[slot] = env._qvel
+        C[slot] = env._ctrl
+
+
 def _act_and_step_batch(envs: Sequence[SimEnv], sel, actions: np.ndarray, action_scale: float,
-                        replaced: dict[int, np.ndarray] | None = None) -> None:
+                        replaced: dict[int, np.ndarray] | None = None, step_physics=step_physics_serial) -> None:
     """Queue each env's PD target, run its substeps; then record peaks and check the episodes' ends.
 
-    `replaced` ({row: action}, see ActionHook.override) overrides rows of `actions`.
+    `replaced` ({row: action}, see ActionHook.override) overrides rows of `actions`;
+    `step_physics(envs, targets)` runs the substeps (step_physics_serial, or another engine's).
     """
     batch = envs[0].batch
     B = batch.buffers
@@ -507,13 +529,8 @@ def _act_and_step_batch(envs: Sequence[SimEnv], sel, actions: np.ndarray, action
         targets[row] = default[row] + action_scale * action
     batch.last_action[sel] = actions
     B["action"][rows] = actions
+    step_physics(envs, targets)
     Q, V, C = batch.qpos, batch.qvel, batch.ctrl
-    for env, target in zip(envs, targets):
-        env._queue_and_step(target)
-        slot = env.slot
-        Q[slot] = env._qpos
-        V[slot] = env._qvel
-        C[slot] = env._ctrl
     B["pd_target"][rows] = C[sel]
     _record_peaks_batch(batch, sel, rows)
     finite = (np.isfinite(Q[sel]).all(axis=1) & np.isfinite(V[sel]).all(axis=1)).tolist()
@@ -579,11 +596,22 @@ class FallSimulator:
         self.robot, self.policy, self.config, self.hook = robot, policy, config, hook
         features = step_buffers(robot)
         self.max_steps = max_episode_steps(config, CONTROL_DT_S)
-        self.batch = _Batch(robot, features, self.max_steps, n_envs)
-        self.envs = [SimEnv(robot, config, features, self.max_steps, self.batch, slot) for slot in range(n_envs)]
+        self.batch = _Batch(robot, features, self.max_steps, n_envs, shared=self.shares_model)
+        self.envs = [self.make_env(features, slot) for slot in range(n_envs)]
         self.phase = GaitPhase(n_envs)
         self.obs = np.zeros((n_envs, OBS_DIM), dtype=np.float32)
         self.default_joint_pos = policy.contract.default_joint_pos
+
+    #: Whether the envs step on the batch's SharedModel (MuJoCo's CPU step); the Warp engine holds
+    #: the envs' fields on the device instead.
+    shares_model = True
+
+    def make_env(self, features, slot: int) -> SimEnv:
+        return SimEnv(self.robot, self.config, features, self.max_steps, self.batch, slot)
+
+    def step_physics(self, envs: Sequence[SimEnv], targets: np.ndarray) -> None:
+        """The running envs' substeps (falldata.sim.warp_simulator replaces this)."""
+        step_physics_serial(envs, targets)
 
     def run(self, specs: Sequence[EpisodeSpec], on_episode=None) -> list[EpisodeResult]:
         queue = deque(specs)
@@ -619,7 +647,7 @@ class FallSimulator:
                 self.obs[sel] = obs
             actions = self.policy.act(obs)
             replaced = self.hook.override(envs, actions) if self.hook is not None else None
-            _act_and_step_batch(envs, sel, actions, action_scale, replaced)
+            _act_and_step_batch(envs, sel, actions, action_scale, replaced, self.step_physics)
             self.phase.advance(self.batch.command)
             for env in envs:
                 if env.done:

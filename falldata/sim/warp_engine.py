@@ -107,7 +107,9 @@ class WarpEngine:
     """
 
     def __init__(self, model: mujoco.MjModel, nworld: int, per_world_fields: Sequence[str] = (),
-                 config: WarpConfig = WarpConfig(), substeps: int = 4):
+                 config: WarpConfig = WarpConfig(), substeps: int = 4, ctrl_per_substep: bool = False):
+        """`ctrl_per_substep`: each substep s takes its controls from `ctrl_substeps[s]` (an action
+        latency that lands mid-step); otherwise `ctrl` is held over the substeps."""
         wp, mjw = import_warp()
         import torch
         from mujoco_warp._src import support
@@ -131,12 +133,21 @@ class WarpEngine:
                 self._expand(name)
             self._contact_ids = wp.array(np.arange(self.d.naconmax, dtype=np.int32), dtype=int)
             self._buffers = [self._substep_buffers() for _ in range(self.substeps)]
+            self._ctrl_sub = (wp.zeros((self.substeps, self.nworld, model.nu), dtype=float)
+                              if ctrl_per_substep else None)
         self._graph = None
         view = wp.to_torch
         self.qpos, self.qvel, self.ctrl = view(self.d.qpos), view(self.d.qvel), view(self.d.ctrl)
         self.qacc_warmstart, self.time = view(self.d.qacc_warmstart), view(self.d.time)
         self.subtree_com = view(self.d.subtree_com)         # [W, nbody, 3], of the state before the last substep
         self.world_fields = {name: view(getattr(self.m, name)) for name in self.per_world_fields}
+        # MuJoCo Warp computes the poses of world-body (static) geoms once, in put_data: a world's
+        # own geom_pos / geom_quat of such a geom (e.g. a placed trip box) must also be written into
+        # its geom_xpos / geom_xmat.
+        static = (model.body_weldid[model.geom_bodyid] == 0) & (model.body_mocapid[model.body_rootid[model.geom_bodyid]] == -1)
+        self._static_geoms = np.flatnonzero(static)
+        self._geom_xpos, self._geom_xmat = view(self.d.geom_xpos), view(self.d.geom_xmat)
+        self.ctrl_substeps = view(self._ctrl_sub) if ctrl_per_substep else None    # [S, W, nu]
         self._overflow_bits = sum(int(getattr(mjw.OverflowType, n)) for n in _BUFFER_OVERFLOWS
                                   if hasattr(mjw.OverflowType, n))
 
@@ -160,21 +171,45 @@ class WarpEngine:
         return out
 
     # -- per episode -------------------------------------------------------------------------------
-    def set_world_model(self, worlds: Sequence[int], models: Sequence[mujoco.MjModel]) -> None:
-        """Per-world field values of `models[i]` into world `worlds[i]` (one upload per field)."""
+    def check_shared(self, model: mujoco.MjModel) -> None:
+        """Refuse a world model whose values of SHARED_ONLY_FIELDS differ from the engine's."""
+        for name, value in self._shared_values.items():
+            if not np.array_equal(getattr(model, name), value):
+                raise FalldataError(f"MuJoCo Warp shares {name} across worlds: this world's scene "
+                                    f"(e.g. a foot-trip heightfield) differs from the engine's")
+
+    def set_world_model(self, worlds: Sequence[int], models: Sequence) -> None:
+        """Per-world field values into world `worlds[i]`, one upload per field: `models[i]` is
+        an MjModel (checked with check_shared) or a {field: value} mapping of the per-world fields."""
         torch = self._torch
         if len(worlds) == 0:
             return
+        values = []
         for model in models:
-            for name, value in self._shared_values.items():
-                if not np.array_equal(getattr(model, name), value):
-                    raise FalldataError(f"MuJoCo Warp shares {name} across worlds: this world's scene "
-                                        f"(e.g. a foot-trip heightfield) differs from the engine's")
+            if isinstance(model, mujoco.MjModel):
+                self.check_shared(model)
+                model = {name: getattr(model, name) for name in self.per_world_fields}
+            values.append(model)
         index = torch.as_tensor(np.asarray(worlds, dtype=np.int64), device=self._device_torch())
         for name, view in self.world_fields.items():
-            rows = np.stack([np.asarray(getattr(model, name), dtype=np.float64) for model in models])
+            rows = np.stack([np.asarray(v[name], dtype=np.float64) for v in values])
             view[index] = torch.as_tensor(rows.reshape(len(models), *view.shape[1:]), dtype=view.dtype,
                                           device=view.device)
+        moved = {"geom_pos", "geom_quat"} & set(self.world_fields)
+        if moved and len(self._static_geoms):
+            geoms = self._static_geoms
+            pos = np.stack([np.asarray(v["geom_pos"] if "geom_pos" in v else self.host_model.geom_pos)[geoms]
+                            for v in values])
+            quat = np.stack([np.asarray(v["geom_quat"] if "geom_quat" in v else self.host_model.geom_quat)[geoms]
+                             for v in values])
+            xmat = np.zeros((len(values), len(geoms), 9))
+            for w, q in enumerate(quat):
+                for g, qq in enumerate(q):
+                    mujoco.mju_quat2Mat(xmat[w, g], qq)
+            sel = (index[:, None], torch.as_tensor(geoms, device=index.device)[None, :])
+            self._geom_xpos[sel] = torch.as_tensor(pos, dtype=self._geom_xpos.dtype, device=self._geom_xpos.device)
+            self._geom_xmat[sel] = torch.as_tensor(xmat.reshape(len(values), len(geoms), 3, 3),
+                                                   dtype=self._geom_xmat.dtype, device=self._geom_xmat.device)
 
     def set_state(self, worlds: Sequence[int], qpos: np.ndarray, qvel: np.ndarray, time_s: np.ndarray | None = None) -> None:
         """qpos [k, nq], qvel [k, nv] into `worlds`; the solver's warm start is cleared (as
@@ -195,7 +230,9 @@ class WarpEngine:
     # -- per control step --------------------------------------------------------------------------
     def _substeps(self) -> None:
         wp, mjw, d, m = self._wp, self._mjw, self.d, self.m
-        for buffers in self._buffers:
+        for s, buffers in enumerate(self._buffers):
+            if self._ctrl_sub is not None:
+                wp.copy(d.ctrl, self._ctrl_sub[s])
             mjw.step(m, d)
             self._support.contact_force(m, d, self._contact_ids, False, buffers["contact_force"])
             wp.copy(buffers["sensordata"], d.sensordata)

@@ -19,8 +19,10 @@ pytest.importorskip("mujoco_warp", reason="the gpu extra is not installed (pip i
 
 from falldata.errors import FalldataError  # noqa: E402
 from falldata.protect.controllers import default_joint_pos  # noqa: E402
+from falldata.sim.factors.foot_trip import apply_trip_geometry  # noqa: E402
 from falldata.sim.robot import SUBSTEPS  # noqa: E402
 from falldata.sim.warp_engine import WarpConfig, WarpEngine  # noqa: E402
+from falldata.sim.warp_simulator import WARP_SIM_FIELDS, trip_box_model  # noqa: E402
 from policy.config import EnvConfig, PPOConfig  # noqa: E402
 from policy.env import FallEnv  # noqa: E402
 from policy.init_sets import stage_one_pool  # noqa: E402
@@ -131,6 +133,34 @@ def test_a_dropped_robot_lands_with_the_cpu_contact_force_and_then_carries_its_w
     assert np.mean(cpu_total[-8:]) == pytest.approx(weight, rel=0.05)
 
 
+def test_a_trip_box_placed_in_one_world_is_hit_in_that_world_only(g1):
+    """Both worlds walk the robot (pushed at 1.5 m/s) towards x = 0.3 m; only world 1 has the
+    trip box there. MuJoCo Warp poses world-body geoms once, so the engine must move the box's
+    geom_xpos / geom_xmat itself: world 1 touches it and is slowed, world 0 passes through."""
+    model = trip_box_model(g1)
+    engine = WarpEngine(model, 2, WARP_SIM_FIELDS, CPU_DEVICE, SUBSTEPS, ctrl_per_substep=True)
+    placed = copy.deepcopy(model)
+    apply_trip_geometry(g1, placed, {"boxes": [{"pos": [0.3, 0.0, 0.15], "half_size": [0.1, 0.3, 0.15],
+                                                "quat": [1.0, 0.0, 0.0, 0.0]}]})
+    engine.set_world_model([1], [{f: getattr(placed, f) for f in WARP_SIM_FIELDS}])
+    start = standing(g1, 0.79)
+    qvel = start.qvel.copy()
+    qvel[0] = 1.5
+    engine.set_state([0, 1], np.tile(start.qpos, (2, 1)), np.tile(qvel, (2, 1)))
+    engine.ctrl_substeps[:] = torch.as_tensor(np.tile(start.ctrl, (SUBSTEPS, 2, 1)), dtype=engine.ctrl_substeps.dtype)
+    box = int(g1.obstacle_geom_ids[0])
+    touched = np.zeros(2, dtype=bool)
+    for _ in range(20):
+        record = engine.step()
+        for s in range(SUBSTEPS):
+            k = int(record.ncontact[s])
+            on_box = (record.contact_geom[s, :k].numpy() == box).any(axis=1)
+            touched[np.unique(record.contact_world[s, :k].numpy()[on_box])] = True
+    assert touched.tolist() == [False, True]
+    x = engine.qpos[:, 0].numpy()
+    assert x[0] - x[1] > 0.03                                           # the box held world 1 back
+
+
 def test_a_contact_buffer_overflow_raises_instead_of_dropping_contacts(g1):
     start = standing(g1, 0.78)                                          # feet on the floor
     engine = WarpEngine(g1.model, 2, (), WarpConfig(device="cpu", nconmax_per_world=1))
@@ -198,3 +228,37 @@ def test_train_policy_refuses_worker_processes_on_the_warp_backend(tmp_path):
 
     with pytest.raises(FalldataError, match="one process"):
         train_policy(tmp_path, stage=1, workers=2, env_config=EnvConfig(backend="warp"))
+
+
+def test_generate_on_warp_gives_the_cpu_datasets_falls(tmp_path):
+    """The same 12 episodes (seed 0, up to 3 factors) generated on both engines: a complete,
+    valid dataset, the same outcome for at least 10 of them (float32 and other collision code
+    make a borderline episode go either way) and, where both fell, the same impact time within
+    20 ms for most; heightfield trips ran on the CPU simulator, so theirs are identical."""
+    import json
+
+    import polars as pl
+
+    from falldata.generate import generate_dataset
+
+    def episodes(path):
+        files = sorted((path / "meta" / "episodes").rglob("*.parquet"))
+        return pl.concat([pl.read_parquet(f) for f in files]).sort("episode_index")
+
+    cpu_dir, warp_dir = tmp_path / "cpu", tmp_path / "warp"
+    generate_dataset(cpu_dir, episodes=12, workers=1, progress=False)
+    summary = generate_dataset(warp_dir, episodes=12, progress=False, backend="warp", warp_worlds=6)
+    assert summary.episodes == 12 and summary.invalid == 0
+    cpu, warp = episodes(cpu_dir), episodes(warp_dir)
+    same = (cpu["outcome"] == warp["outcome"]).to_numpy()
+    assert same.sum() >= 10
+    both = (cpu["fell"] & warp["fell"]).to_numpy()
+    assert both.sum() >= 3
+    close = np.abs(cpu["impact_time_s"].to_numpy()[both] - warp["impact_time_s"].to_numpy()[both]) <= 0.02
+    assert close.mean() >= 0.75
+    for row_cpu, row_warp in zip(cpu.iter_rows(named=True), warp.iter_rows(named=True)):
+        trips = [f for f in json.loads(row_cpu["factors_json"]) if f["name"] == "foot_trip"]
+        if trips and trips[0]["params"]["kind"] == "heightfield":
+            assert row_warp["length"] == row_cpu["length"] and row_warp["impact_time_s"] == row_cpu["impact_time_s"]
+    meta = json.loads((warp_dir / "meta" / "falldata.json").read_text())
+    assert meta["config"]["backend"] == "warp"
