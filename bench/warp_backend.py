@@ -8,7 +8,10 @@ run prints for each engine:
     steps/s (one 50 Hz control step of one env) and sim steps/s (x4 physics steps);
   - for Warp, the bare engine too (WarpEngine.step on the same worlds: physics, contact forces
     and the substep copies, nothing on the host), the limit the env is measured against;
-and the ratio of each to the CPU env measured in this run. The first Warp step of each world
+and the ratio of each to the CPU env measured in this run. With --generate N, generation too:
+N episode specs (seed 0, up to 3 factors, heightfield foot trips left out: those run on the CPU
+simulator under --backend warp) on the CPU FallSimulator (16 envs, one process) and on
+WarpFallSimulator, in env steps/s (control steps of the walking policy) and episodes/s. The first Warp step of each world
 count (kernel compile or CUDA graph capture) is outside the timers. On a machine without CUDA,
 Warp runs on its CPU device: a correctness path, not a fast one; GPU figures need a GPU.
 """
@@ -56,6 +59,37 @@ def time_engine(engine, steps: int) -> float:
     return steps * engine.nworld * engine.substeps / (time.perf_counter() - start)
 
 
+def time_generation(episodes: int, worlds: int, device: str, cpu_env_rate: float) -> list:
+    """Rows for generation of the same specs on the CPU FallSimulator and on WarpFallSimulator."""
+    from falldata.contracts.walking import NominalPolicy
+    from falldata.sim.config import GenerateConfig
+    from falldata.sim.episode import sample_episode
+    from falldata.sim.factors.cooccurrence import load_table
+    from falldata.sim.robot import build_robot
+    from falldata.sim.simulator import FallSimulator
+    from falldata.sim.warp_simulator import WarpFallSimulator, warp_specs_and_cpu_specs
+
+    policy = NominalPolicy()
+    robot = build_robot(policy.contract)
+    table = load_table(None)
+    config = GenerateConfig(factor_table=table.to_json(), training_noise=dict(policy.contract.training_noise))
+    specs, i = [], 0
+    while len(specs) < episodes:
+        specs += warp_specs_and_cpu_specs([sample_episode(config, table, policy.contract.command_ranges, i)])[0]
+        i += 1
+    rows = []
+    for label, sim in (("CPU FallSimulator generation, 16 envs", FallSimulator(robot, policy, config, 16)),
+                       (f"Warp WarpFallSimulator generation, {worlds} worlds",
+                        WarpFallSimulator(robot, policy, config, worlds, warp=WarpConfig(device=device)))):
+        sim.run(specs[:2])                                             # compile / warm up, untimed
+        start = time.perf_counter()
+        results = sim.run(specs)
+        wall = time.perf_counter() - start
+        steps = sum(r.length for r in results)
+        rows.append((f"{label} ({episodes} episodes, {episodes / wall:.2f} episodes/s)", steps / wall, steps / wall * 4))
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cpu-envs", type=int, default=64)
@@ -64,6 +98,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=40, help="timed control steps per measurement")
     parser.add_argument("--states", type=int, default=256, help="Stage I falling states in the pool")
     parser.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
+    parser.add_argument("--generate", type=int, default=0, help="also time generation of N episodes on both engines")
+    parser.add_argument("--gen-worlds", type=int, default=None, help="Warp worlds for --generate (default: N)")
     args = parser.parse_args()
 
     wp, mjw = import_warp()
@@ -87,6 +123,8 @@ def main() -> None:
         rows[-1] = (rows[-1][0], rows[-1][1], rows[-1][1] * 4)
         rows.append((f"Warp bare engine step, {n} worlds", None, time_engine(env.engine, args.steps)))
         del env
+    if args.generate:
+        rows += time_generation(args.generate, args.gen_worlds or args.generate, device, cpu_rate)
     print("\n| workload | env steps/s | sim steps/s | env steps vs CPU (1 thread) |")
     print("|---|---|---|---|")
     for label, env_rate, sim_rate in rows:

@@ -55,6 +55,8 @@ def _write_gemm_onnx(path: Path, n_in: int, n_out: int, metadata: dict | None) -
         (["--workers", "-1"], "--workers must be positive"),
         (["--policy", "does-not-exist.onnx"], "policy not found"),
         (["--robot-xml", "missing.xml"], "robot model not found"),
+        (["--backend", "gpu"], "--backend must be one of"),
+        (["--backend", "warp", "--workers", "2"], "runs in one process"),
     ],
 )
 def test_bad_options(tmp_path, args, pattern):

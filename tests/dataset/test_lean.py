@@ -44,6 +44,24 @@ def test_profiles_name_their_columns(robot):
     assert GenerateConfig().config_hash() != GenerateConfig(record="lean").config_hash()
 
 
+@pytest.mark.unit
+def test_the_backend_enters_the_config_hash_only_when_it_is_not_the_cpu():
+    """A Warp dataset never resumes a CPU one (or the reverse); CPU datasets written before
+    the backend existed keep their hash (the payload without the field)."""
+    import hashlib
+    import json
+
+    from falldata import __version__
+
+    config = GenerateConfig()
+    assert config.config_hash() != GenerateConfig(backend="warp").config_hash()
+    payload = config.to_json()
+    for key in ("policy", "record", "backend"):
+        payload.pop(key)
+    payload.update(falldata_version=__version__, factor_configs=config.factor_configs())
+    assert config.config_hash() == hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def test_lean_stores_the_same_episodes_in_under_700_bytes_per_step(lean_and_full):
     lean, full, _ = lean_and_full
     assert lean.recording_profile == "lean" and full.recording_profile == "full"
