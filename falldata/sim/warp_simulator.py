@@ -1,7 +1,7 @@
 """WarpFallSimulator: FallSimulator with the physics of every env on MuJoCo Warp (`generate --backend warp`).
 
 All the episode logic is FallSimulator's and SimEnv's own (factors, observations, the batched
-walking policy, peaks, fall confirmation, recording); only the substeps differ. The running
+walking policy (evaluated with torch on the engine's device), peaks, fall confirmation, recording); only the substeps differ. The running
 envs are worlds of one falldata.sim.warp_engine.WarpEngine, stepped together once per control
 step:
   1. each env's PD target is queued behind its latency on the host, which gives the controls
@@ -32,6 +32,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from falldata.contracts.onnx_torch import TorchWalkingPolicy
 from falldata.contracts.walking import NominalPolicy
 from falldata.errors import FalldataError
 from falldata.sim.config import GenerateConfig
@@ -113,8 +114,10 @@ class WarpFallSimulator(FallSimulator):
             raise FalldataError("the closed loop (an action hook) runs on the CPU engine only")
         self._shared = SharedModel(trip_box_model(robot), n_envs, MUTABLE_MODEL_FIELDS)
         self._dirty: set[int] = set()
-        super().__init__(robot, policy, config, n_envs)
-        self.engine = WarpEngine(self._shared.model, n_envs, WARP_SIM_FIELDS, warp, SUBSTEPS, ctrl_per_substep=True)
+        engine = WarpEngine(self._shared.model, n_envs, WARP_SIM_FIELDS, warp, SUBSTEPS, ctrl_per_substep=True)
+        # The walking policy runs with torch where the physics runs (falldata.contracts.onnx_torch).
+        super().__init__(robot, TorchWalkingPolicy(policy, engine.qpos.device), config, n_envs)
+        self.engine = engine
         self._ctrl_sub = np.zeros((SUBSTEPS, n_envs, robot.model.nu))
         self._slots = np.asarray(robot.obstacle_geom_ids)
         self._parked = self._park_state()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import mujoco
+import onnx
 import numpy as np
 import pytest
 import torch
@@ -163,3 +164,34 @@ def test_streaming_predictor_refuses_a_run_that_breaks_the_contract(tmp_path):
     config.write_text(config.read_text().replace('"a1"', '"zz"', 1))
     with pytest.raises(FalldataError, match="feature_sources do not match feature_names"):
         StreamingPredictor(tmp_path / "run")
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("name", ["ppo", "fastsac"])
+def test_torch_evaluation_of_a_walking_policy_matches_onnxruntime(name):
+    """Both shipped walking policies (PPO: Gemm + ELU; FastSAC: normaliser, layer norms, SiLU,
+    tanh) on torch give onnxruntime's actions to float32 rounding."""
+    from falldata.contracts.onnx_torch import TorchWalkingPolicy
+    from falldata.contracts.walking import OBS_DIM, NominalPolicy
+
+    policy = NominalPolicy(name)
+    observations = np.random.default_rng(0).normal(0.0, 1.0, (64, OBS_DIM)).astype(np.float32)
+    reference = policy.act(observations)
+    actions = TorchWalkingPolicy(policy).act(observations)
+    assert actions.shape == reference.shape and np.abs(reference).max() > 1.0
+    np.testing.assert_allclose(actions, reference, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.unit
+def test_torch_evaluation_refuses_a_graph_with_an_op_it_does_not_know(tmp_path):
+    from onnx import TensorProto, helper
+
+    from falldata.contracts.onnx_torch import TorchGraph
+
+    node = helper.make_node("Softplus", ["x"], ["y"])
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 3])])
+    path = tmp_path / "softplus.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+    with pytest.raises(FalldataError, match="Softplus"):
+        TorchGraph(path)
