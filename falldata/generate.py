@@ -32,8 +32,8 @@ from falldata.sim.robot import build_robot
 
 EXECUTORS = ("process", "ray")
 BACKENDS = ("cpu", "warp")
-#: Default Warp worlds: on a CUDA device (thousands keep a data-centre GPU busy; each world's
-#: host mirror is ~1.4 MB of MjData plus its frame buffers), and on Warp's CPU device.
+#: Default Warp worlds: on a CUDA device (each world takes ~2.6 MB of host memory: its MjData
+#: mirror 1.4 MB, its frame buffers 1.2 MB), and on Warp's CPU device.
 WARP_WORLDS_GPU = 1024
 WARP_WORLDS_CPU = 16
 

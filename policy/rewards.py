@@ -63,7 +63,7 @@ class SubstepSample:
     joint_torque_nm: np.ndarray     # [J] constraint load torque
 
 
-def _part_forces(contacts, model: mujoco.MjModel, n: int, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
+def part_forces(contacts, model: mujoco.MjModel, n: int, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
     """[n, P] |vector sum of contact forces| per part and in-contact flags, from n envs' decoded
     contacts. Counts ground contacts and contacts between non-adjacent robot links (each side
     gets its force); contacts between adjacent links are filtered as in falldata.damage.metrics."""
@@ -91,7 +91,7 @@ def measure_substep(model: mujoco.MjModel, data: mujoco.MjData, spec: RewardSpec
 
 def measure_captured_substeps(model: mujoco.MjModel, steps: Sequence[CapturedStep], spec: RewardSpec) -> SubstepSample:
     """The impact terms' inputs of n envs' captured sim steps (falldata.damage.metrics.capture_step)."""
-    force, active = _part_forces(decode_contacts(model, [s.contacts for s in steps]), model, len(steps), spec)
+    force, active = part_forces(decode_contacts(model, [s.contacts for s in steps]), model, len(steps), spec)
     return SubstepSample(force, active, joint_reaction_forces_of(steps),
                          np.stack([s.joint_torque_nm for s in steps]))
 

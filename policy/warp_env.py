@@ -7,7 +7,7 @@ engine methods differ: all envs are worlds of one falldata.sim.warp_engine.WarpE
 per-env model fields are per-world rows of it, and each substep's damage quantities come
 from the Warp data (contact forces decoded by MuJoCo Warp, `cfrc_int`, `qfrc_constraint`),
 brought to the host once per control step and measured by the same functions as on the CPU
-(policy.rewards._part_forces, the same joint force and torque reads).
+(policy.rewards.part_forces, the same joint force and torque reads).
 
 Scenes MuJoCo Warp cannot hold per world: it shares the geoms' collision masks and the
 heightfield data across worlds. The foot-trip boxes are therefore enabled in every world and
@@ -18,7 +18,6 @@ left out of the pool, with the count printed.
 
 from __future__ import annotations
 
-import copy
 import json
 import sys
 
@@ -30,10 +29,11 @@ from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.sim.robot import SUBSTEPS, RobotModel
 from falldata.sim.warp_engine import SHARED_ONLY_FIELDS, WarpConfig, WarpEngine
+from falldata.sim.warp_simulator import trip_box_model
 from policy.config import EnvConfig
 from policy.env import MODEL_FIELDS, FallEnv
 from policy.init_sets import InitPool
-from policy.rewards import SubstepSample, _part_forces
+from policy.rewards import SubstepSample, part_forces
 
 #: The per-world fields: FallEnv's edited fields less those MuJoCo Warp shares across worlds.
 WARP_WORLD_FIELDS = tuple(f for f in MODEL_FIELDS if f not in SHARED_ONLY_FIELDS)
@@ -58,16 +58,6 @@ def warp_pool(pool: InitPool) -> InitPool:
     return pool.subset(np.flatnonzero(keep))
 
 
-def warp_model(robot: RobotModel) -> mujoco.MjModel:
-    """The model every world shares: the robot's, with its trip boxes colliding (each world parks
-    or places them through the per-world geom_pos)."""
-    model = copy.deepcopy(robot.model)
-    slots = np.asarray(robot.obstacle_geom_ids)
-    model.geom_contype[slots] = 1
-    model.geom_conaffinity[slots] = 1
-    return model
-
-
 class WarpFallEnv(FallEnv):
     """FallEnv on MuJoCo Warp: `num_envs` worlds of one device-side model."""
 
@@ -77,7 +67,7 @@ class WarpFallEnv(FallEnv):
 
     # -- the four engine methods ------------------------------------------------------------------
     def _init_physics(self) -> None:
-        self._shared_model = warp_model(self.robot)
+        self._shared_model = trip_box_model(self.robot)
         self.engine = WarpEngine(self._shared_model, self.num_envs, WARP_WORLD_FIELDS, self.warp_config, SUBSTEPS)
         self._scratch_data = mujoco.MjData(self.robot.model)
         self._slots = np.asarray(self.robot.obstacle_geom_ids)
@@ -144,7 +134,7 @@ class WarpFallEnv(FallEnv):
             k = int(host["ncontact"][s])
             contacts = contacts_of(host["contact_force"][s, :k], host["contact_frame"][s, :k],
                                    host["contact_geom"][s, :k], host["contact_world"][s, :k])
-            force, active = _part_forces(contacts, self.robot.model, n, self.spec)
+            force, active = part_forces(contacts, self.robot.model, n, self.spec)
             cfrc = host["cfrc_int"][s][:, layout.link_body_ids, 3:6].astype(np.float64)
             reaction = np.sqrt((cfrc * cfrc).sum(axis=-1))
             torque = host["qfrc_constraint"][s][:, layout.dof_adr].astype(np.float64)
