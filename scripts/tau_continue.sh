@@ -23,7 +23,9 @@ shift
 STEPS=${*:-train select data heldout}
 FD=${FALLDATA:-.venv/bin/falldata}
 PY=${PYTHON:-.venv/bin/python}
-SHIPPED=policy/pretrained/policy.onnx
+# The incumbent: the policy shipped when the script ran. To reproduce the runs of 2026-12-16/17,
+# give the one before them: git show 9a17fda:policy/pretrained/policy.onnx > prev.onnx; SHIPPED=prev.onnx
+SHIPPED=${SHIPPED:-policy/pretrained/policy.onnx}
 has() { [[ " $STEPS " == *" $1 "* ]]; }
 
 if has train; then
