@@ -100,7 +100,7 @@ def generate(
         "cpu", "--backend",
         help="Physics: cpu (MuJoCo, float64, bit-reproducible) or warp (MuJoCo Warp on the GPU when there is "
              "one, float32; one process; heightfield foot trips still run on the CPU; needs "
-             "pip install 'falldata[gpu]')."),
+             "pip install 'falldata\\[gpu]')."),
     warp_worlds: Optional[int] = typer.Option(
         None, "--warp-worlds", min=1,
         help="--backend warp: simulations stepped together (default 1024 on a GPU, 16 on Warp's CPU device)."),
@@ -421,7 +421,7 @@ def train_policy_cmd(
     backend: str = typer.Option(
         ENV.backend, "--backend",
         help="Physics: cpu (MuJoCo on CPU threads) or warp (MuJoCo Warp on the GPU when there is one, "
-             "else Warp's CPU device; needs pip install 'falldata[gpu]'; one process, PPO on that device)."),
+             "else Warp's CPU device; needs pip install 'falldata\\[gpu]'; one process, PPO on that device)."),
 ) -> None:
     """Train the protective policy with PPO (rsl_rl, asymmetric actor-critic) and export its ONNX actor."""
     from dataclasses import replace
