@@ -132,7 +132,7 @@ class WarpEngine:
             for name in self.per_world_fields:
                 self._expand(name)
             self._contact_ids = wp.array(np.arange(self.d.naconmax, dtype=np.int32), dtype=int)
-            self._buffers = [self._substep_buffers() for _ in range(self.substeps)]
+            self._buffers = self._substep_buffers()
             self._ctrl_sub = (wp.zeros((self.substeps, self.nworld, model.nu), dtype=float)
                               if ctrl_per_substep else None)
         self._graph = None
@@ -148,6 +148,10 @@ class WarpEngine:
         self._static_geoms = np.flatnonzero(static)
         self._geom_xpos, self._geom_xmat = view(self.d.geom_xpos), view(self.d.geom_xmat)
         self.ctrl_substeps = view(self._ctrl_sub) if ctrl_per_substep else None    # [S, W, nu]
+        # The substep buffers as torch views: what `step` returns, never copied.
+        views = {name: view(array) for name, array in self._buffers.items()}
+        views["ncontact"] = views["ncontact"].reshape(self.substeps)
+        self.record = SubstepRecord(**views)
         self._overflow_bits = sum(int(getattr(mjw.OverflowType, n)) for n in _BUFFER_OVERFLOWS
                                   if hasattr(mjw.OverflowType, n))
 
@@ -162,12 +166,18 @@ class WarpEngine:
         rows = np.repeat(host, self.nworld, axis=0)
         setattr(self.m, name, wp.array(rows, dtype=array.dtype, device=self.device))
 
+    def _recorded(self) -> dict:
+        """The Data arrays each substep copies out, by SubstepRecord field (contact_force apart)."""
+        d = self.d
+        return {"sensordata": d.sensordata, "cfrc_int": d.cfrc_int, "qfrc_constraint": d.qfrc_constraint,
+                "contact_frame": d.contact.frame, "contact_geom": d.contact.geom,
+                "contact_world": d.contact.worldid, "ncontact": d.nacon}
+
     def _substep_buffers(self) -> dict:
-        wp, d = self._wp, self.d
-        like = {"sensordata": d.sensordata, "cfrc_int": d.cfrc_int, "qfrc_constraint": d.qfrc_constraint,
-                "contact_frame": d.contact.frame, "contact_geom": d.contact.geom, "contact_world": d.contact.worldid, "ncontact": d.nacon}
-        out = {name: wp.empty_like(array) for name, array in like.items()}
-        out["contact_force"] = wp.zeros(d.naconmax, dtype=wp.spatial_vector)
+        """One [S, ...] device array per recorded quantity; substep s writes row s."""
+        wp, S = self._wp, self.substeps
+        out = {name: wp.empty((S, *array.shape), dtype=array.dtype) for name, array in self._recorded().items()}
+        out["contact_force"] = wp.zeros((S, self.d.naconmax), dtype=wp.spatial_vector)
         return out
 
     # -- per episode -------------------------------------------------------------------------------
@@ -190,7 +200,7 @@ class WarpEngine:
                 self.check_shared(model)
                 model = {name: getattr(model, name) for name in self.per_world_fields}
             values.append(model)
-        index = torch.as_tensor(np.asarray(worlds, dtype=np.int64), device=self._device_torch())
+        index = torch.as_tensor(np.asarray(worlds, dtype=np.int64), device=self.qpos.device)
         for name, view in self.world_fields.items():
             rows = np.stack([np.asarray(v[name], dtype=np.float64) for v in values])
             view[index] = torch.as_tensor(rows.reshape(len(models), *view.shape[1:]), dtype=view.dtype,
@@ -217,31 +227,24 @@ class WarpEngine:
         torch = self._torch
         if len(worlds) == 0:
             return
-        index = torch.as_tensor(np.asarray(worlds, dtype=np.int64), device=self._device_torch())
+        index = torch.as_tensor(np.asarray(worlds, dtype=np.int64), device=self.qpos.device)
         self.qpos[index] = torch.as_tensor(np.asarray(qpos), dtype=self.qpos.dtype, device=self.qpos.device)
         self.qvel[index] = torch.as_tensor(np.asarray(qvel), dtype=self.qvel.dtype, device=self.qvel.device)
         self.qacc_warmstart[index] = 0.0
         self.time[index] = 0.0 if time_s is None else torch.as_tensor(np.asarray(time_s), dtype=self.time.dtype,
                                                                           device=self.time.device)
 
-    def _device_torch(self):
-        return self.qpos.device
-
     # -- per control step --------------------------------------------------------------------------
     def _substeps(self) -> None:
-        wp, mjw, d, m = self._wp, self._mjw, self.d, self.m
-        for s, buffers in enumerate(self._buffers):
+        wp, mjw, d, m, b = self._wp, self._mjw, self.d, self.m, self._buffers
+        sources = self._recorded()
+        for s in range(self.substeps):
             if self._ctrl_sub is not None:
                 wp.copy(d.ctrl, self._ctrl_sub[s])
             mjw.step(m, d)
-            self._support.contact_force(m, d, self._contact_ids, False, buffers["contact_force"])
-            wp.copy(buffers["sensordata"], d.sensordata)
-            wp.copy(buffers["cfrc_int"], d.cfrc_int)
-            wp.copy(buffers["qfrc_constraint"], d.qfrc_constraint)
-            wp.copy(buffers["contact_frame"], d.contact.frame)
-            wp.copy(buffers["contact_geom"], d.contact.geom)
-            wp.copy(buffers["contact_world"], d.contact.worldid)
-            wp.copy(buffers["ncontact"], d.nacon)
+            self._support.contact_force(m, d, self._contact_ids, False, b["contact_force"][s])
+            for name, source in sources.items():
+                wp.copy(b[name][s], source)
 
     def step(self) -> SubstepRecord:
         """`substeps` physics steps of every world with `ctrl` held; raises FalldataError when a
@@ -266,21 +269,7 @@ class WarpEngine:
             if cuda:
                 wp.synchronize_device(self.device)
         self.check_overflow()
-        return self.records()
-
-    def records(self) -> SubstepRecord:
-        torch, view = self._torch, self._wp.to_torch
-        b = self._buffers
-        return SubstepRecord(
-            sensordata=torch.stack([view(s["sensordata"]) for s in b]),
-            cfrc_int=torch.stack([view(s["cfrc_int"]) for s in b]),
-            qfrc_constraint=torch.stack([view(s["qfrc_constraint"]) for s in b]),
-            contact_force=torch.stack([view(s["contact_force"]) for s in b]),
-            contact_frame=torch.stack([view(s["contact_frame"]) for s in b]),
-            contact_geom=torch.stack([view(s["contact_geom"]) for s in b]),
-            contact_world=torch.stack([view(s["contact_world"]) for s in b]),
-            ncontact=torch.cat([view(s["ncontact"]) for s in b]),
-        )
+        return self.record
 
     def check_overflow(self) -> None:
         flags = self.d.overflow.numpy() & self._overflow_bits
@@ -291,6 +280,7 @@ class WarpEngine:
             raise FalldataError(f"MuJoCo Warp buffer overflow ({', '.join(names)}) in {len(worlds)} of "
                                 f"{self.nworld} worlds: raise WarpConfig.nconmax_per_world (now "
                                 f"{self.config.nconmax_per_world}) or njmax (now {self.config.njmax})")
-        if int(self.d.nacon.numpy()[0]) > self.d.naconmax:
-            raise FalldataError(f"MuJoCo Warp contact overflow: {int(self.d.nacon.numpy()[0])} contacts, "
+        ncontact = int(self.d.nacon.numpy()[0])
+        if ncontact > self.d.naconmax:
+            raise FalldataError(f"MuJoCo Warp contact overflow: {ncontact} contacts, "
                                 f"room for {self.d.naconmax}: raise WarpConfig.nconmax_per_world")
