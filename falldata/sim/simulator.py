@@ -336,21 +336,32 @@ class SimEnv:
         _act_and_step_batch([self], np.array([self.slot]), action[None].astype(np.float32), action_scale,
                             None if action.dtype == np.float32 else {0: action})
 
+    def _enqueue(self, target: np.ndarray) -> None:
+        """Queue `target` behind the active latency (the sim step it acts from); with no latency
+        and nothing queued, it goes straight into ctrl."""
+        if self._delaying or self.pending:
+            latency = max((f.action_latency_s(dr.params) for f, dr in self._delaying), default=0.0)
+            self.pending.append((self.sim_step + int(round(latency / SIM_DT_S)), target))
+        else:
+            self._ctrl[:] = target
+
+    def _pop_due(self, sim_step: int) -> None:
+        """ctrl for sim step `sim_step`: the latest queued target due by then."""
+        pending, ctrl = self.pending, self._ctrl
+        while pending and pending[0][0] <= sim_step:
+            ctrl[:] = pending.popleft()[1]
+
     def _queue_and_step(self, target: np.ndarray) -> None:
         """Queue `target` behind the active latency, then run the substeps, keeping sensors."""
         pending, d, m = self.pending, self.data, self._stepping_model()
         sim_step = self.sim_step
-        sensordata, cfrc_int, ctrl, found = self._sensordata, self._cfrc_int, self._ctrl, self.nonfoot_found_adr
+        sensordata, cfrc_int, found = self._sensordata, self._cfrc_int, self.nonfoot_found_adr
         step, count_nonzero = mujoco.mj_step, np.count_nonzero
         watch = self._watch_contact
-        if self._delaying or pending:
-            latency = max((f.action_latency_s(dr.params) for f, dr in self._delaying), default=0.0)
-            pending.append((sim_step + int(round(latency / SIM_DT_S)), target))
-        else:
-            ctrl[:] = target          # no latency and nothing queued: the target acts from this substep
+        self._enqueue(target)
         for sensor_row, cfrc_row in self._substep_rows:
-            while pending and pending[0][0] <= sim_step:
-                ctrl[:] = pending.popleft()[1]
+            if pending:
+                self._pop_due(sim_step)
             step(m, d)
             sensor_row[:] = sensordata
             cfrc_row[:] = cfrc_int

@@ -38,7 +38,7 @@ from falldata.errors import FalldataError
 from falldata.sim.config import GenerateConfig
 from falldata.sim.episode import EpisodeSpec
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
-from falldata.sim.robot import SIM_DT_S, SUBSTEPS, RobotModel
+from falldata.sim.robot import SUBSTEPS, RobotModel
 from falldata.sim.shared_model import SharedModel
 from falldata.sim.simulator import FallSimulator, SimEnv
 from falldata.sim.warp_engine import SHARED_ONLY_FIELDS, WarpConfig, WarpEngine
@@ -175,17 +175,11 @@ class WarpFallSimulator(FallSimulator):
         engine, ctrl_sub = self.engine, self._ctrl_sub
         # 1. each env's controls per substep: its latency queue, as SimEnv._queue_and_step runs it.
         for env, target in zip(envs, targets):
-            pending, sim_step, slot, ctrl = env.pending, env.sim_step, env.slot, env._ctrl
-            if env._delaying or pending:
-                latency = max((f.action_latency_s(dr.params) for f, dr in env._delaying), default=0.0)
-                pending.append((sim_step + int(round(latency / SIM_DT_S)), target))
-                for s in range(SUBSTEPS):
-                    while pending and pending[0][0] <= sim_step + s:
-                        ctrl[:] = pending.popleft()[1]
-                    ctrl_sub[s, slot] = ctrl
-            else:
-                ctrl[:] = target
-                ctrl_sub[:, slot] = target
+            env._enqueue(target)
+            for s in range(SUBSTEPS):
+                if env.pending:
+                    env._pop_due(env.sim_step + s)
+                ctrl_sub[s, env.slot] = env._ctrl
         self._upload({env.slot for env in envs})
         engine.ctrl_substeps[...] = torch.as_tensor(ctrl_sub, dtype=engine.ctrl_substeps.dtype,
                                                     device=engine.ctrl_substeps.device)
