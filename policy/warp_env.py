@@ -29,7 +29,7 @@ from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.sim.robot import SUBSTEPS, RobotModel
 from falldata.sim.warp_engine import SHARED_ONLY_FIELDS, WarpConfig, WarpEngine
-from falldata.sim.warp_simulator import trip_box_model
+from falldata.sim.warp_simulator import enable_trip_boxes, trip_box_model
 from policy.config import EnvConfig
 from policy.env import MODEL_FIELDS, FallEnv
 from policy.init_sets import InitPool
@@ -70,10 +70,9 @@ class WarpFallEnv(FallEnv):
         self._shared_model = trip_box_model(self.robot)
         self.engine = WarpEngine(self._shared_model, self.num_envs, WARP_WORLD_FIELDS, self.warp_config, SUBSTEPS)
         self._scratch_data = mujoco.MjData(self.robot.model)
-        self._slots = np.asarray(self.robot.obstacle_geom_ids)
         self._qpos = np.zeros((self.num_envs, self.robot.model.nq))
         self._qvel = np.zeros((self.num_envs, self.robot.model.nv))
-        self._pending: dict[int, tuple[dict, np.ndarray, np.ndarray]] = {}
+        self._pending: dict[int, dict] = {}          # env -> its per-world fields, until uploaded
         self.device = str(self.engine.qpos.device)        # rsl_rl learns where the physics runs
 
     def close(self) -> None:
@@ -93,12 +92,10 @@ class WarpFallEnv(FallEnv):
         mujoco.mj_forward(model, data)
         # The shared-only fields: the trip boxes are enabled in every world (parked ones sit far
         # below the floor, where nothing reaches them); anything else must equal the engine's.
-        model.geom_contype[self._slots] = 1
-        model.geom_conaffinity[self._slots] = 1
+        enable_trip_boxes(self.robot, model)
         self.engine.check_shared(model)
-        self._pending[k] = ({f: getattr(model, f).copy() for f in WARP_WORLD_FIELDS},
-                            data.qpos.copy(), data.qvel.copy())
-        self._qpos[k], self._qvel[k] = data.qpos, data.qvel
+        self._pending[k] = {f: getattr(model, f).copy() for f in WARP_WORLD_FIELDS}
+        self._qpos[k], self._qvel[k] = data.qpos, data.qvel      # uploaded with the fields
         return data
 
     def reset_envs(self, envs) -> None:
@@ -110,9 +107,8 @@ class WarpFallEnv(FallEnv):
         if not self._pending:
             return
         worlds = sorted(self._pending)
-        self.engine.set_world_model(worlds, [self._pending[k][0] for k in worlds])
-        self.engine.set_state(worlds, np.stack([self._pending[k][1] for k in worlds]),
-                              np.stack([self._pending[k][2] for k in worlds]))
+        self.engine.set_world_model(worlds, [self._pending[k] for k in worlds])
+        self.engine.set_state(worlds, self._qpos[worlds], self._qvel[worlds])
         self._pending.clear()
 
     def _current_q(self) -> np.ndarray:

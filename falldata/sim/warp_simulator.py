@@ -62,10 +62,16 @@ def trip_box_model(robot: RobotModel) -> mujoco.MjModel:
     trip keeps them parked at DISABLED_Z_M below the floor (world geoms never touch each other),
     one with a trip places them through its per-world geom_pos / geom_size / geom_quat."""
     model = copy.deepcopy(robot.model)
+    enable_trip_boxes(robot, model)
+    return model
+
+
+def enable_trip_boxes(robot: RobotModel, model: mujoco.MjModel) -> None:
+    """Make `model`'s trip boxes collide, as in the Warp model (its collision masks are shared by
+    all worlds), so that a world's model compares equal to it there (WarpEngine.check_shared)."""
     slots = np.asarray(robot.obstacle_geom_ids)
     model.geom_contype[slots] = 1
     model.geom_conaffinity[slots] = 1
-    return model
 
 
 class WarpSimEnv(SimEnv):
@@ -119,7 +125,6 @@ class WarpFallSimulator(FallSimulator):
         super().__init__(robot, TorchWalkingPolicy(policy, engine.qpos.device), config, n_envs)
         self.engine = engine
         self._ctrl_sub = np.zeros((SUBSTEPS, n_envs, robot.model.nu))
-        self._slots = np.asarray(robot.obstacle_geom_ids)
         self._parked = self._park_state()
 
     def make_env(self, features, slot: int) -> SimEnv:
@@ -148,8 +153,7 @@ class WarpFallSimulator(FallSimulator):
             values = []
             for k in worlds:
                 model = self._shared.use(k)
-                model.geom_contype[self._slots] = 1      # boxes always collide in the Warp model
-                model.geom_conaffinity[self._slots] = 1
+                enable_trip_boxes(self.robot, model)
                 engine.check_shared(model)
                 values.append({f: getattr(model, f).copy() for f in WARP_SIM_FIELDS})
                 self._shared.load_from(k, model)
