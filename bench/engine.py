@@ -17,8 +17,10 @@ control step's `physics_state`), one run prints:
     to (b) at nthread 1 and its own unit: the generation pipeline (the run that recorded the
     states), and from T falling states (the falls' last 0.3 s before impact, as Stage II init
     states): eval-damage trials (rollout_protective_episodes under damping and the shipped
-    protective policy), the protective-policy env (FallEnv, 64 envs, threads 1 and 2) and, with --predictor, the closed loop (FallSimulator + ProtectionHook
-    under the shipped policy, threshold 0.5), each next to the issue-13 figure it replaces;
+    protective policy), the protective-policy env (FallEnv, 64 envs, threads 1 and 2) and, with --predictor, the whole
+    `simulate --protect` verb under the shipped policy (twins, protected run, switch states,
+    damage) with every protected episode re-simulated and with only the engaged ones, each
+    next to the issue-13 figure it replaces;
 (f) T envs stepped in turn on one shared model vs one model copy each: what per-env model
     copies (factor edits, domain randomisation) cost MuJoCo's step in the caches.
 
@@ -47,7 +49,6 @@ from falldata.contracts.protective import (  # noqa: E402
     PROTECTIVE_ACTION_DIM, PROTECTIVE_EPISODE_STEPS, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY,
 )
 from falldata.contracts.walking import CONTROL_DT_S, NominalPolicy  # noqa: E402
-from falldata.protect.closed_loop import Protection  # noqa: E402
 from falldata.protect.controllers import make_controller  # noqa: E402
 from falldata.protect.eval_damage import TRIALS_PER_TASK  # noqa: E402
 from falldata.protect.rollout import ProtectiveTrial, rollout_protective_episodes  # noqa: E402
@@ -228,13 +229,27 @@ def env_rate(states: np.ndarray, threads: int, n_steps: int = 80) -> float:
     return n_steps * 64 / seconds
 
 
-def closed_loop_rate(robot, policy, specs: list, predictor_run: str, envs: int) -> tuple[float, int]:
-    """(episodes/s, control steps) of the closed loop's protected run on `specs`."""
-    hook = Protection(predictor_run, SHIPPED_POLICY, 0.5).build(robot, policy)
-    simulator = FallSimulator(robot, policy, GenerateConfig(seed=3), envs, hook=hook)
-    began = time.perf_counter()
-    results = simulator.run(specs)
-    return len(results) / (time.perf_counter() - began), sum(r.length for r in results)
+def closed_loop_rates(predictor_run: str, episodes: int, workers: int) -> dict[bool, tuple[float, dict[str, float]]]:
+    """The whole `simulate --protect` verb under the shipped policy on `episodes` episodes, with
+    the protected run re-simulating every episode (`reuse_twins=False`, the path before) and only
+    the engaged ones (the default): {reuse_twins: (episodes/s, seconds per phase)}."""
+    import tempfile
+
+    from falldata.protect.closed_loop import simulate_protect
+
+    rates = {}
+    for reuse in (False, True):
+        marks: list[tuple[str, float]] = []
+        with tempfile.TemporaryDirectory() as tmp:
+            began = time.perf_counter()
+            simulate_protect(Path(tmp) / "run", predictor_run, SHIPPED_POLICY, episodes=episodes, seed=3,
+                             workers=workers, reuse_twins=reuse,
+                             log=lambda line: marks.append((line.split("] ")[-1], time.perf_counter())))
+            seconds = time.perf_counter() - began
+        ends = [t for _, t in marks[1:]] + [began + seconds]
+        rates[reuse] = (episodes / seconds, {name: end - t for (name, t), end in zip(marks, ends)
+                                             if name.startswith(("unprotected", "protected", "switch", "damage"))})
+    return rates
 
 
 def main(argv=None) -> int:
@@ -244,6 +259,9 @@ def main(argv=None) -> int:
     parser.add_argument("--trials", type=int, default=64, help="eval-damage trials per controller (default 64)")
     parser.add_argument("--predictor", type=str, default=None,
                         help="predictor run directory for the closed loop (e.g. demo_out/predictor); omitted: skipped")
+    parser.add_argument("--closed-loop-episodes", type=int, default=200,
+                        help="episodes of the closed-loop runs (default 200, the issue's figure)")
+    parser.add_argument("--closed-loop-workers", type=int, default=2, help="their worker processes (default 2)")
     args = parser.parse_args(argv)
     load = os.getloadavg()[0]
     policy = NominalPolicy()
@@ -306,9 +324,15 @@ def main(argv=None) -> int:
     print(f"(f) {args.trials} envs in turn, held ctrl: one shared model {shared:,.0f} sim steps/s, one model copy "
           f"per env {own:,.0f} ({own / shared:.2f}x; the copies' memory is {robot.model.nbuffer / 1e6:.0f} MB each)")
     if args.predictor:
-        episodes_per_s, control_steps = closed_loop_rate(robot, policy, specs, args.predictor, args.envs)
-        _row("    closed loop (protected run)", control_steps * SUBSTEPS * episodes_per_s / len(specs), limit,
-             f"{episodes_per_s:.1f} episodes/s", BEFORE["closed loop"])
+        rates = closed_loop_rates(args.predictor, args.closed_loop_episodes, args.closed_loop_workers)
+        issue = 200 / 63
+        for reuse, label in ((False, "every episode re-simulated"), (True, "engaged episodes only (default)")):
+            episodes_per_s, phases = rates[reuse]
+            phase_text = ", ".join(f"{name.split(':')[0]} {sec:.1f} s" for name, sec in phases.items())
+            print(f"    closed loop, whole verb, {label}: {episodes_per_s:.2f} episodes/s = {episodes_per_s / issue:.2f}x "
+                  f"the issue's {issue:.2f}/s ({args.closed_loop_episodes} episodes, {args.closed_loop_workers} "
+                  f"worker(s); {phase_text})")
+        print(f"    closed loop, engaged only vs every episode: {rates[True][0] / rates[False][0]:.2f}x")
     else:
         print("    closed loop: skipped (give --predictor RUN, e.g. demo_out/predictor after `make demo`)")
     return 0

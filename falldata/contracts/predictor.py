@@ -91,6 +91,13 @@ class StreamingPredictor:
             raise FalldataError(f"{config_path}: no state_size and the ONNX hidden size is symbolic")
         self.state_size = state
         self.run_dir = run_dir
+        # features(): per column, the feature positions it fills, its elements and offsets.
+        self._by_column: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        for column in dict.fromkeys(s["column"] for s in self.sources):
+            positions = [k for k, s in enumerate(self.sources) if s["column"] == column]
+            self._by_column[column] = (
+                np.array(positions), np.array([int(self.sources[k].get("element", 0)) for k in positions]),
+                np.array([float(self.sources[k].get("offset", 0.0)) for k in positions]))
 
     @property
     def columns(self) -> list[str]:
@@ -99,11 +106,15 @@ class StreamingPredictor:
 
     def features(self, frames: dict[str, np.ndarray]) -> np.ndarray:
         """[T, F] float32 features from recorded columns {name: [T, ...]} (1-D columns: element 0)."""
-        def column(s):
-            values = np.asarray(frames[s["column"]])
-            return values[:, int(s.get("element", 0))] if values.ndim == 2 else values
-
-        return np.stack([column(s) + s.get("offset", 0.0) for s in self.sources], axis=1).astype(np.float32)
+        # One gather per column (not per feature): the same values, in each column's own dtype
+        # (x + offset, then rounded to float32), as per-feature code would give.
+        first = np.asarray(frames[self.sources[0]["column"]])
+        out = np.empty((len(first), len(self.sources)), dtype=np.float32)
+        for column, (positions, elements, offsets) in self._by_column.items():
+            values = np.asarray(frames[column])
+            picked = values[:, elements] if values.ndim == 2 else values[:, None]
+            out[:, positions] = picked + offsets.astype(values.dtype)
+        return out
 
     def initial_hidden(self, batch: int = 1) -> np.ndarray:
         """[1, batch, H] the recurrent state at episode start (zeros)."""

@@ -87,6 +87,17 @@ class Dataset:
         table = self._read(shard["data_file"], columns, filters=[("episode_index", "=", episode_index)])
         return table_to_numpy(table)
 
+    def shard_frames(self, episode_index: int, columns: Sequence[str]) -> dict[int, dict[str, np.ndarray]]:
+        """`columns` of every episode in the shard that holds `episode_index`, read in one pass:
+        {episode index: {column: [length, *shape]}} (episode_frames for a whole shard)."""
+        columns = [c for c in dict.fromkeys(columns) if c != "episode_index"]
+        self._check_stored(columns)
+        data = table_to_numpy(self._read(self._shard_of(episode_index)["data_file"], ["episode_index", *columns]))
+        episode = data.pop("episode_index")
+        starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+        ends = np.r_[starts[1:], len(episode)]
+        return {int(episode[a]): {c: values[a:b] for c, values in data.items()} for a, b in zip(starts, ends)}
+
     def frames(self, columns: Sequence[str] | None = None) -> pl.LazyFrame:
         """All frames, lazily (polars scan over the data shards)."""
         self._check_stored(columns)

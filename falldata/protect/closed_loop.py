@@ -22,6 +22,7 @@ switch: the protective controller's gains are multiplied by its stiffness/dampin
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -43,8 +44,10 @@ from falldata.protect.eval_damage import eval_damage
 from falldata.protect.init_states import CANDIDATE_COLUMNS, recorded_candidate, write_init_set
 from falldata.sim.columns import Feature, frame_features
 from falldata.sim.config import GenerateConfig
-from falldata.sim.executors import WorkerSetup, run_shards
-from falldata.sim.pd import GainScale, actuator_ids, apply_pd_gains
+from falldata.sim.episode import EpisodeSpec, sample_episode
+from falldata.sim.executors import WorkerSetup, run_shards, shard_episode_ids
+from falldata.sim.factors.cooccurrence import table_from_json
+from falldata.sim.pd import PD_GAIN_FIELDS, GainScale, actuator_ids, apply_pd_gains
 from falldata.sim.robot import RobotModel, build_robot
 from falldata.sim.simulator import EpisodeResult, SimEnv
 
@@ -101,19 +104,19 @@ class ProtectionHook:
                 if env.slot not in self.controllers:
                     self.controllers[env.slot] = make_controller(self.controller_name)
                 watch.controller = self.controllers[env.slot]
-                watch.ids = actuator_ids(robot, env.model)
-                watch.controller.reset(env.model, env.data, robot)
+                watch.ids = actuator_ids(robot, env.own_model)
+                watch.controller.reset(env.own_model, env.data, robot)
             watch.active.append(watch.controller is not None)
         protected = [row for row, watch in enumerate(watches) if watch.controller is not None]
         if not protected:
             return replaced
         commands = step_commands([watches[row].controller for row in protected],
-                                 [envs[row].model for row in protected], [envs[row].data for row in protected], robot)
+                                 [envs[row].own_model for row in protected], [envs[row].data for row in protected], robot)
         for row, command in zip(protected, commands):
             env = envs[row]
             # Gains now, times the mismatch's scales (the controller's own would drop them);
             # the target goes through the env's action path (and its latency queue).
-            apply_pd_gains(env.model, watches[row].ids, mismatch_scale_now(env).apply(command))
+            apply_pd_gains(env.edit_model(PD_GAIN_FIELDS), watches[row].ids, mismatch_scale_now(env).apply(command))
             replaced[row] = (command.target_rad - contract.default_joint_pos) / contract.action_scale
         return replaced
 
@@ -141,39 +144,120 @@ def engage_step(result: EpisodeResult) -> int | None:
     return int(np.argmax(active)) if active.any() else None
 
 
+def recorded_result(spec: EpisodeSpec, row: dict, frames: dict[str, np.ndarray],
+                    features: dict[str, Feature]) -> EpisodeResult:
+    """A stored episode as the EpisodeResult its simulation gave: `row` from the episodes table,
+    `frames` its stored columns (each reshaped to [length, *feature shape], as the simulator's
+    buffers are), `spec` the spec it was simulated from."""
+    factors = json.loads(row["factors_json"])
+    length = int(row["length"])
+    kept = {name: np.asarray(frames[name]).reshape(length, *features[name].shape) for name in features}
+    return EpisodeResult(
+        spec=spec, frames={"timestamp": frames["timestamp"], **kept}, length=length, fell=bool(row["fell"]),
+        impact_time_s=row["impact_time_s"], impact_sim_step=row["impact_sim_step"],
+        impact_body=row["impact_body"], impact_geom=row["impact_geom"], valid=bool(row["valid"]),
+        invalid_reason=row["invalid_reason"],
+        factor_onsets_s={f["name"]: f["onset_s"] for f in factors},
+        realized={f["name"]: f["realized"] for f in factors if f["realized"] is not None},
+        contact_events=json.loads(row["contact_events_json"]),
+    )
+
+
+class TwinEpisodes:
+    """The unprotected twins as protected episodes that never engage: the closed loop's episode
+    is its twin step for step until the switch, so one whose predictor stream never reaches
+    the threshold is the twin itself, plus `protect.fall_prob` (the same stream) and
+    `protect.active` (all False). Only the engaged episodes need simulating again."""
+
+    def __init__(self, twin, config: GenerateConfig, command_ranges, fall_probs: dict[int, np.ndarray],
+                 threshold: float, features: dict[str, Feature]):
+        self.twin, self.config, self.command_ranges = twin, config, command_ranges
+        self.fall_probs, self.features = fall_probs, features
+        self.rows = {r["episode_index"]: r for r in twin.episodes().iter_rows(named=True)}
+        self.engaged = {i for i, prob in fall_probs.items() if (prob >= threshold).any()}
+        self.table = table_from_json(config.factor_table)
+        self.frame_columns = ["timestamp", *[name for name in features if name not in PROTECT_FEATURES]]
+        self._shard: dict[int, dict[str, np.ndarray]] = {}    # the frames of the last shard read
+
+    def result(self, episode_index: int) -> EpisodeResult:
+        """Episode `episode_index` of the protected run, which never engages (not in `engaged`)."""
+        spec = sample_episode(self.config, self.table, self.command_ranges, episode_index)
+        if episode_index not in self._shard:
+            self._shard = self.twin.shard_frames(episode_index, self.frame_columns)
+        frames = self._shard[episode_index]
+        frame_features = {name: self.features[name] for name in self.frame_columns[1:]}
+        result = recorded_result(spec, self.rows[episode_index], frames, frame_features)
+        prob = self.fall_probs[episode_index]
+        result.frames["protect.fall_prob"] = np.asarray(prob, dtype=np.float32)
+        result.frames["protect.active"] = np.zeros(len(prob), dtype=bool)
+        return result
+
+
 def simulate_protected(writer: DatasetWriter, config: GenerateConfig, policy: str, protection: Protection,
-                       episodes: int, workers: int) -> dict[int, tuple[int, float] | None]:
+                       episodes: int, workers: int, twins: TwinEpisodes | None = None) -> dict[int, tuple[int, float] | None]:
     """Episodes 0..episodes-1 of `config` under `protection`, written through `writer` shard by
-    shard; per episode, its switch (step, fall_prob there), or None where protection never engaged."""
-    setup = WorkerSetup(policy=policy, robot_xml=None, config=config,
-                        n_envs=min(config.episodes_per_shard, 16), action_hook=protection)
-    pending = iter(range(-(-episodes // config.episodes_per_shard)))
+    shard; per episode, its switch (step, fall_prob there), or None where protection never engaged.
+
+    With `twins`, only the episodes in `twins.engaged` are simulated, `n_envs` of them per task
+    (whatever their shards), and the others are the twins'; a shard is written once all its
+    engaged episodes are back."""
+    n_envs = min(config.episodes_per_shard, 16)
+    setup = WorkerSetup(policy=policy, robot_xml=None, config=config, n_envs=n_envs, action_hook=protection)
+    shards = range(-(-episodes // config.episodes_per_shard))
     switches: dict[int, tuple[int, float] | None] = {}
 
-    def next_shards(capacity: int):
-        for _ in range(max(capacity, 0)):
-            shard = next(pending, None)
-            if shard is None:
-                return
-            yield shard, episodes
+    def shard_ids(shard: int):
+        return shard_episode_ids(shard, config.episodes_per_shard, episodes)
 
-    def deliver(shard_index: int, results: list) -> None:
+    def write(shard: int, results: list) -> None:
         for result in results:
             k = engage_step(result)
             switches[result.spec.episode_index] = (
                 None if k is None else (k, float(result.frames["protect.fall_prob"][k])))
-        writer.add(shard_index, results)
+        writer.add(shard, results)
 
-    run_shards(setup, next_shards, deliver, lambda fell: None, workers)
+    if twins is None:
+        tasks = iter([(shard, episodes) for shard in shards])
+        deliver = write
+    else:
+        engaged = [i for i in range(episodes) if i in twins.engaged]
+        tasks = iter(enumerate(tuple(engaged[a: a + n_envs]) for a in range(0, len(engaged), n_envs)))
+        simulated: dict[int, EpisodeResult] = {}
+        waiting = {shard: [i for i in shard_ids(shard) if i in twins.engaged] for shard in shards}
+
+        def deliver(_task: int, results: list) -> None:
+            simulated.update((r.spec.episode_index, r) for r in results)
+            for shard in [s for s, ids in waiting.items() if all(i in simulated for i in ids)]:
+                del waiting[shard]
+                write(shard, [simulated.pop(i) if i in simulated else twins.result(i) for i in shard_ids(shard)])
+
+        deliver(-1, [])                                   # the shards without an engaged episode
+
+    def next_tasks(capacity: int):
+        for _ in range(max(capacity, 0)):
+            task = next(tasks, None)
+            if task is None:
+                return
+            yield task
+
+    run_shards(setup, next_tasks, deliver, lambda fell: None, workers)
     return switches
 
 
-def first_alarms(dataset, predictor: StreamingPredictor, threshold: float) -> dict[int, int | None]:
-    """Per episode of the unprotected twin: the first step with fall_prob >= threshold."""
-    valid = [row["episode_index"] for row in dataset.episodes().iter_rows(named=True) if row["valid"]]
-    probs = predictor.fall_probs([predictor.features(dataset.episode_frames(i, predictor.columns)) for i in valid])
+def stream_fall_probs(dataset, predictor: StreamingPredictor) -> dict[int, np.ndarray]:
+    """Per episode of the unprotected twin (valid or not): fall_prob at every step, streamed as
+    the closed loop streams it (each row of a batched step is what it would be alone)."""
+    frames = {}
+    for shard in dataset.shards:
+        frames.update(dataset.shard_frames(shard["first_episode"], predictor.columns))
+    ids = sorted(frames)
+    return dict(zip(ids, predictor.fall_probs([predictor.features(frames[i]) for i in ids])))
+
+
+def first_alarms(fall_probs: dict[int, np.ndarray], threshold: float) -> dict[int, int | None]:
+    """Per episode: the first step with fall_prob >= threshold (None: never)."""
     alarms = {}
-    for i, prob in zip(valid, probs):
+    for i, prob in fall_probs.items():
         hits = np.flatnonzero(prob >= threshold)
         alarms[i] = int(hits[0]) if hits.size else None
     return alarms
@@ -181,8 +265,11 @@ def first_alarms(dataset, predictor: StreamingPredictor, threshold: float) -> di
 
 def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episodes: int = 200, seed: int = 0,
                      max_factors: int = 3, threshold: float | None = None, workers: int | None = None,
-                     policy: str = "ppo", progress: bool = False, log=print) -> dict:
-    """Closed-loop protection over `episodes` perturbed episodes; writes OUT/{unprotected,protected,switch_states}."""
+                     policy: str = "ppo", progress: bool = False, log=print, reuse_twins: bool = True) -> dict:
+    """Closed-loop protection over `episodes` perturbed episodes; writes OUT/{unprotected,protected,switch_states}.
+
+    `reuse_twins=False` simulates every protected episode again, engaged or not (the same data:
+    a test compares the two)."""
     check_controller_name(controller)
     if controller == "nominal":
         raise FalldataError("--protect nominal is the unprotected twin itself; choose damping, default-pose or PATH.onnx")
@@ -201,7 +288,8 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
     generate_dataset(twin_dir, episodes=episodes, seed=seed, max_factors=max_factors, workers=workers,
                      policy=policy, progress=progress)
     twin = open_dataset(twin_dir)
-    alarms = first_alarms(twin, predictor, threshold)
+    fall_probs = stream_fall_probs(twin, predictor)
+    alarms = first_alarms(fall_probs, threshold)
 
     # 2. The protected closed loop, recorded like generated episodes.
     log("[2/4] protected closed loop")
@@ -215,7 +303,10 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
         "closed_loop": {"predictor_run": str(Path(predictor_run).absolute()), "threshold": threshold,
                         "controller": controller}})
     writer.open()
-    switches = simulate_protected(writer, config, policy, protection, episodes, workers or os.cpu_count() or 1)
+    # Only the episodes whose stream reaches the threshold are simulated again; the rest are
+    # their twins (TwinEpisodes), to the bit (tests/protect/test_closed_loop.py).
+    twins = TwinEpisodes(twin, config, pol.contract.command_ranges, fall_probs, threshold, features) if reuse_twins else None
+    switches = simulate_protected(writer, config, policy, protection, episodes, workers or os.cpu_count() or 1, twins)
     engaged_at = {i: None if s is None else s[0] for i, s in switches.items()}
     writer.finalize()
 

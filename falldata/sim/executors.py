@@ -1,7 +1,10 @@
 """Where shards are simulated: in this process, in local worker processes, or on Ray.
 
-Every executor runs the same function, `simulate_shard(setup, shard_index, episode_limit)`,
-and hands back (shard_index, results). Workers only simulate; the caller writes the
+Every executor runs the same function, `simulate_shard(setup, shard_index, episodes)`,
+and hands back (shard_index, results). `episodes` is the run's episode count (the shard's
+episodes are cut at it; None: no limit), or a tuple of episode indices to run, `shard_index`
+then being the task's key (the closed loop re-simulates only the episodes whose protection
+engages, a batch of them per task). Workers only simulate; the caller writes the
 shards, so a retried task can never write a shard twice.
 """
 
@@ -64,14 +67,19 @@ def _simulator(setup: WorkerSetup):
     return _CACHE
 
 
-def shard_episode_ids(shard_index: int, episodes_per_shard: int, episode_limit: int | None) -> range:
-    """Episodes of shard k: [k*S, (k+1)*S), cut at the requested episode count."""
+def shard_episode_ids(shard_index: int, episodes_per_shard: int,
+                      episode_limit: int | None | tuple[int, ...]) -> range | tuple[int, ...]:
+    """Episodes of shard k: [k*S, (k+1)*S), cut at the requested episode count; or, for a
+    tuple, those episode indices (a task of chosen episodes, `shard_index` its key)."""
+    if isinstance(episode_limit, tuple):
+        return episode_limit
     first = shard_index * episodes_per_shard
     last = first + episodes_per_shard
     return range(first, last if episode_limit is None else min(last, episode_limit))
 
 
-def simulate_shard(setup: WorkerSetup, shard_index: int, episode_limit: int | None, on_episode=None):
+def simulate_shard(setup: WorkerSetup, shard_index: int, episode_limit: int | None | tuple[int, ...],
+                   on_episode=None):
     cache = _simulator(setup)
     config = setup.config
     specs = [

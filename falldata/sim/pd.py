@@ -70,6 +70,10 @@ def nominal_gains(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
     return robot.model.actuator_gainprm[ids, 0].copy(), -robot.model.actuator_biasprm[ids, 2].copy()
 
 
+#: The model fields apply_pd_gains edits.
+PD_GAIN_FIELDS = ("actuator_gainprm", "actuator_biasprm")
+
+
 def apply_pd_gains(model: mujoco.MjModel, ids: np.ndarray, command: PdCommand) -> None:
     """tau = kp*ctrl - kp*q - kd*dq: gain kp, bias (0, -kp, -kd)."""
     model.actuator_gainprm[ids, 0] = command.kp_nm_per_rad

@@ -52,14 +52,16 @@ class SharedModel:
             self._loaded = k
         return self.model
 
-    def load_from(self, k: int, model: mujoco.MjModel) -> None:
-        """Simulation k's values become `model`'s (e.g. an episode's edited model copy)."""
-        self.load_values(k, {name: getattr(model, name) for name in self.fields})
+    def load_from(self, k: int, model: mujoco.MjModel, names: Sequence[str] | None = None) -> None:
+        """Simulation k's values become `model`'s (e.g. an episode's edited model copy): of all
+        per-simulation fields, or of `names` alone (the others were not edited)."""
+        self.load_values(k, {name: getattr(model, name) for name in (self.fields if names is None else names)})
 
     def load_values(self, k: int, fields: Mapping[str, np.ndarray]) -> None:
-        """Simulation k's values become `fields` ({name: value} for every per-simulation field)."""
-        for name, values in self.values.items():
-            values[k] = fields[name]
+        """Simulation k's values of the named per-simulation fields become `fields` ({name: value})."""
+        for name, value in fields.items():
+            values = self.values[name]
+            values[k] = value
             if np.array_equal(values[k], self._base[name]):
                 self._edited[k].discard(name)
             else:

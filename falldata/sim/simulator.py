@@ -186,6 +186,7 @@ class SimEnv:
         self._model_exposed = False                # `model` was handed out: reload its fields every step
         self._fields_stale = True                  # the shared model's values for this slot lag `_model`
         self._model_replaced = False               # `model` was set from outside: step on it directly
+        self._edited_fields: set[str] = set()      # fields edited through `edit_model` since the last step
         self.data = mujoco.MjData(self._model)
         self.pristine = {name: getattr(robot.model, name).copy() for name in MUTABLE_MODEL_FIELDS}
         self.buffers = {name: buf[slot] for name, buf in batch.buffers.items()}
@@ -216,6 +217,18 @@ class SimEnv:
         self._model_exposed = True
         return self._model
 
+    @property
+    def own_model(self) -> mujoco.MjModel:
+        """This env's model, to read without exposing it (an edit must go through edit_model)."""
+        return self._model
+
+    def edit_model(self, names: Sequence[str]) -> mujoco.MjModel:
+        """This env's model, for an edit of `names` (of MUTABLE_MODEL_FIELDS) made now, before the
+        next step, which then reloads just those into the shared model (an edit through `model`
+        makes every later step reload every field, as the reference may be kept and edited later)."""
+        self._edited_fields.update(names)
+        return self._model
+
     @model.setter
     def model(self, value: mujoco.MjModel) -> None:
         # A replaced model may differ beyond MUTABLE_MODEL_FIELDS: this env steps on it itself.
@@ -230,6 +243,10 @@ class SimEnv:
         if self._fields_stale or self._model_exposed:
             shared.load_from(self.slot, self._model)
             self._fields_stale = False
+            self._edited_fields.clear()
+        elif self._edited_fields:
+            shared.load_from(self.slot, self._model, tuple(self._edited_fields))
+            self._edited_fields.clear()
         return shared.use(self.slot)
 
     # -- episode lifecycle -------------------------------------------------------------

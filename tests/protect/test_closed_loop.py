@@ -88,3 +88,51 @@ def test_batched_predictor_rows_equal_single_streams(trained_small):
     for i in range(n):
         prob, alone = predictor.step(features[i: i + 1], hidden[:, i: i + 1])
         assert prob[0] == probs[i] and np.array_equal(alone[0, 0], hidden_out[0, i])
+
+
+def test_twins_stand_in_for_episodes_that_never_engage(closed_loop, trained_small, tmp_path):
+    """Only engaged episodes are simulated again; the others are taken from their twins. The
+    protected dataset must be what simulating every episode again writes, to the bit."""
+    import pyarrow.parquet as pq
+
+    from falldata.contracts.predictor import StreamingPredictor
+    from falldata.protect.closed_loop import stream_fall_probs
+
+    out, _ = closed_loop
+    # A threshold between the episodes' peak fall_prob, so that some engage and some do not.
+    peaks = sorted({float(p.max()) for p in stream_fall_probs(open_dataset(out / "unprotected"),
+                                                               StreamingPredictor(trained_small[1])).values()})
+    assert len(peaks) >= 2
+    middle = len(peaks) // 2
+    threshold = (peaks[middle - 1] + peaks[middle]) / 2
+    runs = {}
+    for reuse in (True, False):
+        runs[reuse] = simulate_protect(tmp_path / str(reuse), trained_small[1], "damping", episodes=8, seed=5,
+                                       threshold=threshold, workers=2 if reuse else 1, log=lambda *_: None,
+                                       reuse_twins=reuse)
+    summary = runs[True]
+    assert 0 < summary["engaged"] < summary["valid"]
+    assert {k: v for k, v in runs[False].items() if k != "elapsed_s"} == {k: v for k, v in summary.items() if k != "elapsed_s"}
+    for kind in ("data", "meta/episodes"):
+        mine = sorted((tmp_path / "True" / "protected" / kind).rglob("*.parquet"))
+        theirs = sorted((tmp_path / "False" / "protected" / kind).rglob("*.parquet"))
+        assert mine and [p.name for p in mine] == [p.name for p in theirs]
+        for a, b in zip(mine, theirs):
+            assert pq.read_table(a).equals(pq.read_table(b)), a
+
+
+def test_features_gather_equals_per_feature_columns(trained_small):
+    """StreamingPredictor.features gathers per column; each feature must be its column's
+    element plus offset, rounded to float32, as the predictor was trained on."""
+    from falldata.contracts.predictor import StreamingPredictor
+
+    predictor = StreamingPredictor(trained_small[1])
+    rng = np.random.default_rng(1)
+    frames = {}
+    for source in predictor.sources:
+        width = max(frames.get(source["column"], np.zeros((0, 0))).shape[1:] or (0,))
+        frames[source["column"]] = np.zeros((5, max(width, int(source.get("element", 0)) + 1)), np.float32)
+    frames = {c: rng.normal(size=v.shape).astype(np.float32) for c, v in frames.items()}
+    expected = np.stack([frames[s["column"]][:, int(s.get("element", 0))] + np.float32(s.get("offset", 0.0))
+                         for s in predictor.sources], axis=1)
+    np.testing.assert_array_equal(predictor.features(frames), expected)
