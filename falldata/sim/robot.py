@@ -15,6 +15,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -212,9 +214,29 @@ def _contact_dataspec(fields: str) -> int:
     return sum(1 << int(bits[f]) for f in fields.split())
 
 
+#: Robots built in this process, by (model file and its mtime and size, contract): worker
+#: processes forked after the parent's first build inherit them.
+_BUILT: dict[tuple, RobotModel] = {}
+
+
 def build_robot(policy: PolicyContract, xml_path: Path | None = None) -> RobotModel:
-    """Compile the instrumented model for `policy` from `xml_path` (default: Menagerie G1)."""
+    """The instrumented model for `policy` from `xml_path` (default: Menagerie G1).
+
+    Compiled once per process and input (~1 s); every call returns its own copy (~0.06 s), so
+    that no caller sees another's edits."""
     xml_path = Path(xml_path) if xml_path is not None else default_scene_xml()
+    try:
+        stat = xml_path.stat()
+    except OSError:
+        return _compile_robot(policy, xml_path)             # its error message is _compile_robot's
+    key = (str(xml_path.resolve()), stat.st_mtime_ns, stat.st_size, policy.sha256, policy.dof_names,
+           policy.kp.tobytes(), policy.kd.tobytes(), np.asarray(policy.default_joint_pos).tobytes())
+    if key not in _BUILT:
+        _BUILT[key] = _compile_robot(policy, xml_path)
+    return copy.deepcopy(_BUILT[key])
+
+
+def _compile_robot(policy: PolicyContract, xml_path: Path) -> RobotModel:
     spec = _load_spec(xml_path)
     try:
         base_hash = model_hash(spec.copy().compile() if hasattr(spec, "copy") else spec.compile())
