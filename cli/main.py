@@ -411,6 +411,10 @@ def train_policy_cmd(
         ENV.leg_waist_kd_nms_per_rad, "--leg-waist-kd", min=0.0,
         help="PD damping kd of the 15 leg and waist joints while the policy acts (N*m*s/rad; 10 = damping "
              "mode's). Every other gain stays the nominal walking policy's; the ONNX carries them all."),
+    leg_waist_kp_scale: float = typer.Option(
+        ENV.leg_waist_kp_scale, "--leg-waist-kp-scale", min=0.01, max=1.0,
+        help="PD stiffness kp of the 15 leg and waist joints while the policy acts, as a multiple of the "
+             "nominal walking policy's (0.01..1; 1 = nominal). The ONNX carries the gains."),
     reward_weight: list[str] = typer.Option(
         [], "--reward-weight",
         help="NAME=W: replace one reward term's weight (<= 0; repeat for several). Terms and defaults: "
@@ -441,7 +445,8 @@ def train_policy_cmd(
     weights = run(reward_weights, overrides)
     if backend not in ("cpu", "warp"):
         fail(f"--backend must be cpu or warp, got {backend!r}")
-    env_config = EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd, reward=replace(ENV.reward, weights=weights),
+    env_config = EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd, leg_waist_kp_scale=leg_waist_kp_scale,
+                           reward=replace(ENV.reward, weights=weights),
                            backend=backend)
     result = run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes, env_config=env_config,

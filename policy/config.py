@@ -130,6 +130,10 @@ class EnvConfig:
     #: kp = 14 moves them with a 0.7 s time constant, too slow to keep the hands off the
     #: ground within a 0.8 s episode. None: nominal kd everywhere.
     leg_waist_kd_nms_per_rad: float | None = 10.0
+    #: Stiffness kp of the leg and waist joints while the protective policy acts, as a multiple
+    #: of the nominal walking policy's (1 = nominal). Below 1 the legs and waist yield more on
+    #: impact; falldata's lever, not the paper's (which does not give its policy's gains).
+    leg_waist_kp_scale: float = 1.0
     #: Share of episodes whose initial observation history is the init state's stored
     #: frames (real pre-switch frames for dataset states); the rest fill the history with
     #: the switch frame, as falldata.protect.controllers.OnnxController does at deployment.

@@ -109,6 +109,8 @@ class FallEnv:
         self.kp, self.kd = nominal_gains(robot)
         if config.leg_waist_kd_nms_per_rad is not None:
             self.kd = np.where(leg_and_waist_joints(robot), config.leg_waist_kd_nms_per_rad, self.kd)
+        if config.leg_waist_kp_scale != 1.0:
+            self.kp = np.where(leg_and_waist_joints(robot), self.kp * config.leg_waist_kp_scale, self.kp)
         self.ids = actuator_ids(robot, robot.model)
         self.joint_ids = np.array([mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in robot.joint_names])
         self.root_body = mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_BODY, ROOT_BODY)

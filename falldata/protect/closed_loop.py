@@ -7,8 +7,11 @@ such as `damping`) takes over for the rest of the episode. Episodes are recorded
 generated ones (plus `protect.fall_prob` and `protect.active` per step), so
 `export-mcap`/`view` show them.
 
-The report compares each episode with its unprotected twin (same seed: identical until
-the switch, which happens at the same step in both):
+Each episode has an unprotected twin (same seed: identical until the switch, which happens
+at the same step in both). Hence only the episodes whose predictor stream reaches the
+threshold are simulated under protection; the others are written from their twins
+(`TwinEpisodes`), the same bytes simulating them again would give. The report compares
+each episode with its twin:
 - engaged: episodes where protection switched on; false activations: engaged episodes
   whose twin recovered; missed: twin falls with no switch before impact;
 - damage: from each switch state, the paper's 40-step protective episode under the

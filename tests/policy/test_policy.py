@@ -322,13 +322,14 @@ def test_train_policy_cli_exports_the_gains_it_trained_with(capsule_robot, tmp_p
 
     out = tmp_path / "run"
     result = CliRunner().invoke(app, ["train-policy", "--out", str(out), "--stage", "1", "--iterations", "1",
-                                      "--envs", "2", "--leg-waist-kd", "5"])
+                                      "--envs", "2", "--leg-waist-kd", "5", "--leg-waist-kp-scale", "0.5"])
     assert result.exit_code == 0, result.output
     meta = {p.key: json.loads(p.value) for p in onnx.load(str(out / "policy.onnx")).metadata_props}
-    legs, nominal_kd = leg_and_waist_joints(capsule_robot), nominal_gains(capsule_robot)[1]
+    legs, (nominal_kp, nominal_kd) = leg_and_waist_joints(capsule_robot), nominal_gains(capsule_robot)
     np.testing.assert_allclose(meta["kd"], np.where(legs, 5.0, nominal_kd))
-    np.testing.assert_allclose(meta["kp"], nominal_gains(capsule_robot)[0])
-    assert json.loads((out / "config.json").read_text())["env"]["leg_waist_kd_nms_per_rad"] == 5.0
+    np.testing.assert_allclose(meta["kp"], np.where(legs, 0.5 * nominal_kp, nominal_kp))   # arms stay nominal
+    env_config = json.loads((out / "config.json").read_text())["env"]
+    assert env_config["leg_waist_kd_nms_per_rad"] == 5.0 and env_config["leg_waist_kp_scale"] == 0.5
     curve = sorted((out / "curve").glob("*.onnx"))            # 1 iteration x 40 steps x 2 envs
     assert [p.name for p in curve] == ["policy_0000000080.onnx"]
     curve_meta = {p.key: json.loads(p.value) for p in onnx.load(str(curve[0])).metadata_props}
