@@ -19,11 +19,8 @@ set -euo pipefail
 OUT=${1:?usage: scripts/kp_finetune.sh OUT_DIR [train] [select] [data] [heldout]}
 shift
 STEPS=${*:-train select data heldout}
-FD=${FALLDATA:-.venv/bin/falldata}
-PY=${PYTHON:-.venv/bin/python}
-SHIPPED=${SHIPPED:-policy/pretrained/policy.onnx}     # the incumbent: the policy shipped when the script ran
+. "$(dirname "$0")/finetune_steps.sh"
 KP=${KP:-0.5}
-has() { [[ " $STEPS " == *" $1 "* ]]; }
 
 if has train; then
   "$FD" train-policy --out "$OUT/runs/kp" --stage 2 --init "$OUT/init_fit" --init-actor "$SHIPPED" \
@@ -31,18 +28,11 @@ if has train; then
     --seed 7 --entropy-coef 0 --reward-weight torque=-0.5 --reward-weight joint=-0.25 --reward-weight peak_torque=-3
 fi
 if has select; then
-  mkdir -p "$OUT/runs/shipped/curve"
-  cp "$SHIPPED" "$OUT/runs/shipped/curve/policy_0000000000.onnx"
-  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "$OUT/runs/kp" --out "$OUT/curve_select_kp" --every 3
-  "$PY" scripts/pick_actor.py "$OUT/curve_select_kp/curve.csv" --runs kp --out "$OUT/pick_kp.onnx" --illegal-gate \
-    --only-if-better
+  select_pick kp "$OUT/curve_select_kp" "$OUT/pick_kp.onnx" --illegal-gate --only-if-better
 fi
 if has data; then
-  "$FD" generate "$OUT/heldout3_ds" --episodes 2048 --seed 20261221
-  "$FD" sample-init "$OUT/heldout3_ds" --predictor "$OUT/predictor" --first-alarm --out "$OUT/init_heldout3_first"
+  heldout_data heldout3 20261221
 fi
 if has heldout; then
-  controllers=(--controller damping --controller "$SHIPPED")
-  [[ -f "$OUT/pick_kp.onnx" ]] && controllers+=(--controller "$OUT/pick_kp.onnx")
-  "$FD" eval-damage "$OUT/init_heldout3_first" "${controllers[@]}" --out "$OUT/heldout3_first"
+  heldout_eval heldout3 "$OUT/pick_kp.onnx"
 fi

@@ -21,12 +21,7 @@ set -euo pipefail
 OUT=${1:?usage: scripts/tau_continue.sh OUT_DIR [train] [select] [data] [heldout]}
 shift
 STEPS=${*:-train select data heldout}
-FD=${FALLDATA:-.venv/bin/falldata}
-PY=${PYTHON:-.venv/bin/python}
-# The incumbent: the policy shipped when the script ran. To reproduce the runs of 2026-12-16/17,
-# give the one before them: git show 9a17fda:policy/pretrained/policy.onnx > prev.onnx; SHIPPED=prev.onnx
-SHIPPED=${SHIPPED:-policy/pretrained/policy.onnx}
-has() { [[ " $STEPS " == *" $1 "* ]]; }
+. "$(dirname "$0")/finetune_steps.sh"
 
 if has train; then
   "$FD" train-policy --out "$OUT/runs/ft2" --stage 2 --init "$OUT/init_fit" --resume "$OUT/runs/ft/final.pt" \
@@ -34,18 +29,11 @@ if has train; then
     --reward-weight torque=-0.5 --reward-weight joint=-0.25 --reward-weight peak_torque=-3
 fi
 if has select; then
-  mkdir -p "$OUT/runs/shipped/curve"
-  cp "$SHIPPED" "$OUT/runs/shipped/curve/policy_0000000000.onnx"
-  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "$OUT/runs/ft2" --out "$OUT/curve_select2" --every 3
-  "$PY" scripts/pick_actor.py "$OUT/curve_select2/curve.csv" --runs ft2 --out "$OUT/pick2.onnx" --illegal-gate \
-    --only-if-better
+  select_pick ft2 "$OUT/curve_select2" "$OUT/pick2.onnx" --illegal-gate --only-if-better
 fi
 if has data; then
-  "$FD" generate "$OUT/heldout2_ds" --episodes 2048 --seed 20261220
-  "$FD" sample-init "$OUT/heldout2_ds" --predictor "$OUT/predictor" --first-alarm --out "$OUT/init_heldout2_first"
+  heldout_data heldout2 20261220
 fi
 if has heldout; then
-  controllers=(--controller damping --controller "$SHIPPED")
-  [[ -f "$OUT/pick2.onnx" ]] && controllers+=(--controller "$OUT/pick2.onnx")
-  "$FD" eval-damage "$OUT/init_heldout2_first" "${controllers[@]}" --out "$OUT/heldout2_first"
+  heldout_eval heldout2 "$OUT/pick2.onnx"
 fi

@@ -22,12 +22,7 @@ set -euo pipefail
 OUT=${1:?usage: scripts/tau_finetune.sh OUT_DIR [data] [train] [select] [heldout]}
 shift
 STEPS=${*:-data train select heldout}
-FD=${FALLDATA:-.venv/bin/falldata}
-PY=${PYTHON:-.venv/bin/python}
-# The incumbent: the policy shipped when the script ran. To reproduce the runs of 2026-12-16/17,
-# give the one before them: git show 9a17fda:policy/pretrained/policy.onnx > prev.onnx; SHIPPED=prev.onnx
-SHIPPED=${SHIPPED:-policy/pretrained/policy.onnx}
-has() { [[ " $STEPS " == *" $1 "* ]]; }
+. "$(dirname "$0")/finetune_steps.sh"
 
 if has data; then
   "$FD" generate "$OUT/train_ds" --episodes 8192 --seed 0
@@ -46,10 +41,7 @@ if has train; then
     --reward-weight torque=-0.5 --reward-weight joint=-0.25 --reward-weight peak_torque=-3
 fi
 if has select; then
-  mkdir -p "$OUT/runs/shipped/curve"            # the shipped actor as the curve's first point
-  cp "$SHIPPED" "$OUT/runs/shipped/curve/policy_0000000000.onnx"
-  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "$OUT/runs/ft" --out "$OUT/curve_select" --every 3
-  "$PY" scripts/pick_actor.py "$OUT/curve_select/curve.csv" --runs ft --out "$OUT/pick.onnx"
+  select_pick ft "$OUT/curve_select" "$OUT/pick.onnx"
 fi
 if has heldout; then
   "$FD" eval-damage "$OUT/init_heldout_first" --controller damping --controller "$OUT/pick.onnx" \

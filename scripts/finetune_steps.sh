@@ -1,0 +1,37 @@
+# Shared by the protective-policy fine-tune scripts (tau_finetune.sh, tau_continue.sh,
+# kp_finetune.sh): sourced after each sets OUT and STEPS.
+FD=${FALLDATA:-.venv/bin/falldata}
+PY=${PYTHON:-.venv/bin/python}
+# The incumbent: the policy shipped when the script ran. To reproduce the runs of 2026-12-16/17,
+# give the one before them: git show 9a17fda:policy/pretrained/policy.onnx > prev.onnx; SHIPPED=prev.onnx
+SHIPPED=${SHIPPED:-policy/pretrained/policy.onnx}
+has() { [[ " $STEPS " == *" $1 "* ]]; }
+
+# select_pick RUN CURVE_DIR PICK_ONNX [pick_actor.py flags]: every third save interval's actor of
+# runs/RUN (and its last), with the shipped actor as the curve's first row, on the selection
+# states against damping mode; then the fixed rule of scripts/pick_actor.py. When the rule
+# picks nothing, it says so and the script goes on (heldout then evaluates the shipped actor).
+select_pick() {
+  local run=$1 curve=$2 pick=$3
+  shift 3
+  mkdir -p "$OUT/runs/shipped/curve"
+  cp "$SHIPPED" "$OUT/runs/shipped/curve/policy_0000000000.onnx"
+  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "$OUT/runs/$run" --out "$curve" --every 3
+  "$PY" scripts/pick_actor.py "$curve/curve.csv" --runs "$run" --out "$pick" "$@" \
+    || echo "select: no actor of runs/$run was picked"
+}
+
+# heldout_data NAME SEED: a new 2,048-episode dataset OUT/NAME_ds and its first-alarm states
+# OUT/init_NAME_first under OUT/predictor.
+heldout_data() {
+  "$FD" generate "$OUT/$1_ds" --episodes 2048 --seed "$2"
+  "$FD" sample-init "$OUT/$1_ds" --predictor "$OUT/predictor" --first-alarm --out "$OUT/init_$1_first"
+}
+
+# heldout_eval NAME PICK_ONNX: damping, the shipped actor and the pick (if one was picked) on
+# OUT/init_NAME_first, into OUT/NAME_first.
+heldout_eval() {
+  local controllers=(--controller damping --controller "$SHIPPED")
+  [[ -f "$2" ]] && controllers+=(--controller "$2")
+  "$FD" eval-damage "$OUT/init_$1_first" "${controllers[@]}" --out "$OUT/$1_first"
+}
