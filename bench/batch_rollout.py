@@ -69,11 +69,7 @@ class _RolloutSimulator(FallSimulator):
                 env._fields_stale = False
                 env._edited_fields.clear()
             mujoco.mj_getState(env.own_model, env.data, rows[s], INTEGRATION)
-            env._enqueue(target)
-            for k in range(SUBSTEPS):
-                if env.pending:
-                    env._pop_due(env.sim_step + k)
-                self.ctrl[s, k] = env.data.ctrl
+            env.substep_controls(target, self.ctrl[s])
         if len(envs) == len(self.envs):
             self.engine.rollout(SUBSTEPS, control=self.ctrl, record=("sensordata", "cfrc_int"), out=self.out)
         else:

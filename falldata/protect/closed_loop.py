@@ -175,11 +175,12 @@ class TwinEpisodes:
     def __init__(self, twin, config: GenerateConfig, command_ranges, fall_probs: dict[int, np.ndarray],
                  threshold: float, features: dict[str, Feature]):
         self.twin, self.config, self.command_ranges = twin, config, command_ranges
-        self.fall_probs, self.features = fall_probs, features
+        self.fall_probs = fall_probs
         self.rows = {r["episode_index"]: r for r in twin.episodes().iter_rows(named=True)}
         self.engaged = {i for i, prob in fall_probs.items() if (prob >= threshold).any()}
         self.table = table_from_json(config.factor_table)
-        self.frame_columns = ["timestamp", *[name for name in features if name not in PROTECT_FEATURES]]
+        self.frame_features = {name: f for name, f in features.items() if name not in PROTECT_FEATURES}
+        self.frame_columns = ["timestamp", *self.frame_features]
         self._shard: dict[int, dict[str, np.ndarray]] = {}    # the frames of the last shard read
 
     def result(self, episode_index: int) -> EpisodeResult:
@@ -188,8 +189,7 @@ class TwinEpisodes:
         if episode_index not in self._shard:
             self._shard = self.twin.shard_frames(episode_index, self.frame_columns)
         frames = self._shard[episode_index]
-        frame_features = {name: self.features[name] for name in self.frame_columns[1:]}
-        result = recorded_result(spec, self.rows[episode_index], frames, frame_features)
+        result = recorded_result(spec, self.rows[episode_index], frames, self.frame_features)
         prob = self.fall_probs[episode_index]
         result.frames["protect.fall_prob"] = np.asarray(prob, dtype=np.float32)
         result.frames["protect.active"] = np.zeros(len(prob), dtype=bool)

@@ -368,6 +368,16 @@ class SimEnv:
         while pending and pending[0][0] <= sim_step:
             ctrl[:] = pending.popleft()[1]
 
+    def substep_controls(self, target: np.ndarray, out: np.ndarray) -> None:
+        """Queue `target` behind the active latency and write the ctrl of each of this control
+        step's SUBSTEPS sim steps into `out` [SUBSTEPS, nu], as `_queue_and_step` applies them
+        (for engines that take all substeps' controls at once)."""
+        self._enqueue(target)
+        for s in range(SUBSTEPS):
+            if self.pending:
+                self._pop_due(self.sim_step + s)
+            out[s] = self._ctrl
+
     def _queue_and_step(self, target: np.ndarray) -> None:
         """Queue `target` behind the active latency, then run the substeps, keeping sensors."""
         pending, d, m = self.pending, self.data, self._stepping_model()

@@ -179,11 +179,7 @@ class WarpFallSimulator(FallSimulator):
         engine, ctrl_sub = self.engine, self._ctrl_sub
         # 1. each env's controls per substep: its latency queue, as SimEnv._queue_and_step runs it.
         for env, target in zip(envs, targets):
-            env._enqueue(target)
-            for s in range(SUBSTEPS):
-                if env.pending:
-                    env._pop_due(env.sim_step + s)
-                ctrl_sub[s, env.slot] = env._ctrl
+            env.substep_controls(target, ctrl_sub[:, env.slot])
         self._upload({env.slot for env in envs})
         engine.ctrl_substeps[...] = torch.as_tensor(ctrl_sub, dtype=engine.ctrl_substeps.dtype,
                                                     device=engine.ctrl_substeps.device)
