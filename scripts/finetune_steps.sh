@@ -1,5 +1,9 @@
 # Shared by the protective-policy fine-tune scripts (tau_finetune.sh, tau_continue.sh,
-# kp_finetune.sh): sourced after each sets OUT and STEPS.
+# kp_finetune.sh): each sets DEFAULT_STEPS and sources this with its arguments (OUT_DIR [STEP...]).
+set -euo pipefail
+OUT=${1:?usage: $0 OUT_DIR [STEP...]   steps: $DEFAULT_STEPS (default: all)}
+shift
+STEPS=${*:-$DEFAULT_STEPS}
 FD=${FALLDATA:-.venv/bin/falldata}
 PY=${PYTHON:-.venv/bin/python}
 # The incumbent: the policy shipped when the script ran. To reproduce the runs of 2026-12-16/17,
@@ -34,4 +38,19 @@ heldout_eval() {
   local controllers=(--controller damping --controller "$SHIPPED")
   [[ -f "$2" ]] && controllers+=(--controller "$2")
   "$FD" eval-damage "$OUT/init_$1_first" "${controllers[@]}" --out "$OUT/$1_first"
+}
+
+# gated_steps RUN CURVE_DIR PICK_ONNX NAME SEED: the select, data and heldout steps of a fine-tune
+# judged by the N_illegal-gated rule (--illegal-gate --only-if-better) and reported on a new
+# held-out dataset NAME with seed SEED.
+gated_steps() {
+  if has select; then
+    select_pick "$1" "$2" "$3" --illegal-gate --only-if-better
+  fi
+  if has data; then
+    heldout_data "$4" "$5"
+  fi
+  if has heldout; then
+    heldout_eval "$4" "$3"
+  fi
 }

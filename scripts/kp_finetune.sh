@@ -15,11 +15,8 @@
 #   - data: a new held-out dataset, seed 20261221 (2,048 episodes, never generated before), and
 #     its first-alarm states under the same predictor;
 #   - heldout: damping, the shipped actor and the pick on those states.
-set -euo pipefail
-OUT=${1:?usage: scripts/kp_finetune.sh OUT_DIR [train] [select] [data] [heldout]}
-shift
-STEPS=${*:-train select data heldout}
-. "$(dirname "$0")/finetune_steps.sh"
+DEFAULT_STEPS="train select data heldout"
+. "$(dirname "$0")/finetune_steps.sh" "$@"
 KP=${KP:-0.5}
 
 if has train; then
@@ -27,12 +24,4 @@ if has train; then
     --leg-waist-kp-scale "$KP" --envs 128 --workers 2 --iterations 5000 --max-minutes "${MINUTES:-60}" \
     --seed 7 --entropy-coef 0 --reward-weight torque=-0.5 --reward-weight joint=-0.25 --reward-weight peak_torque=-3
 fi
-if has select; then
-  select_pick kp "$OUT/curve_select_kp" "$OUT/pick_kp.onnx" --illegal-gate --only-if-better
-fi
-if has data; then
-  heldout_data heldout3 20261221
-fi
-if has heldout; then
-  heldout_eval heldout3 "$OUT/pick_kp.onnx"
-fi
+gated_steps kp "$OUT/curve_select_kp" "$OUT/pick_kp.onnx" heldout3 20261221

@@ -17,23 +17,12 @@
 #   - data: a new held-out dataset, seed 20261220 (2,048 episodes, never generated before), and
 #     its first-alarm states under the same predictor.
 #   - heldout: damping, the pick and the shipped actor on those states.
-set -euo pipefail
-OUT=${1:?usage: scripts/tau_continue.sh OUT_DIR [train] [select] [data] [heldout]}
-shift
-STEPS=${*:-train select data heldout}
-. "$(dirname "$0")/finetune_steps.sh"
+DEFAULT_STEPS="train select data heldout"
+. "$(dirname "$0")/finetune_steps.sh" "$@"
 
 if has train; then
   "$FD" train-policy --out "$OUT/runs/ft2" --stage 2 --init "$OUT/init_fit" --resume "$OUT/runs/ft/final.pt" \
     --envs 128 --workers 2 --iterations 5000 --max-minutes "${MINUTES:-45}" --seed 6 --entropy-coef 0 \
     --reward-weight torque=-0.5 --reward-weight joint=-0.25 --reward-weight peak_torque=-3
 fi
-if has select; then
-  select_pick ft2 "$OUT/curve_select2" "$OUT/pick2.onnx" --illegal-gate --only-if-better
-fi
-if has data; then
-  heldout_data heldout2 20261220
-fi
-if has heldout; then
-  heldout_eval heldout2 "$OUT/pick2.onnx"
-fi
+gated_steps ft2 "$OUT/curve_select2" "$OUT/pick2.onnx" heldout2 20261220

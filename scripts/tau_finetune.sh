@@ -18,11 +18,8 @@
 # all; it counts as better than the shipped actor only if it also scores below it there.
 # On 2 cores: data ~10 min, label + predictor ~4 min, init states ~4 min, train MINUTES
 # (default 32), select ~3 min, heldout ~1 min.
-set -euo pipefail
-OUT=${1:?usage: scripts/tau_finetune.sh OUT_DIR [data] [train] [select] [heldout]}
-shift
-STEPS=${*:-data train select heldout}
-. "$(dirname "$0")/finetune_steps.sh"
+DEFAULT_STEPS="data train select heldout"
+. "$(dirname "$0")/finetune_steps.sh" "$@"
 
 if has data; then
   "$FD" generate "$OUT/train_ds" --episodes 8192 --seed 0
