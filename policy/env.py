@@ -18,6 +18,9 @@ terminal (the fall is over: no bootstrap). MuJoCo steps the envs in a loop split
 `threads` worker threads (mj_step releases the GIL), each thread's envs on one shared model
 holding the env's own edited fields (falldata.sim.shared_model); everything else (targets,
 the reward terms of every substep, regulation terms) runs once per step over all envs as arrays.
+After each substep an env keeps only three MjData arrays (sensordata, qfrc_constraint,
+cfrc_int): the part forces of the impact terms come from the robot's touch sensors
+(policy.vulnerability.PartTouch), the contact list's numbers without reading the contact list.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from tensordict import TensorDict
 from falldata.contracts.protective import PROTECTIVE_ACTION_DIM, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY
 from falldata.sim.pd import PdCommand, actuator_ids, apply_pd_gains, nominal_gains
 from falldata.protect.controllers import bound_targets, default_joint_pos, joint_velocity_limits
-from falldata.damage.metrics import DamageLayout, capture_step
+from falldata.damage.metrics import DamageLayout
 from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S
@@ -48,11 +51,10 @@ from policy.init_sets import InitPool
 from policy.observations import CRITIC_DIM, add_frame_noise, clean_frame, critic_extras, frames_batch, noisy_frame
 from policy.randomization import RANDOMIZED_MODEL_FIELDS, apply_randomization, sample_randomization
 from policy.rewards import (
-    IMPACT_TERMS, REWARD_TERMS, ControlSample, SubstepSample, impact_penalties, measure_captured_substeps, regulation_penalties,
-    reward_spec,
-    weight_vector,
+    IMPACT_TERMS, REWARD_TERMS, ControlSample, SubstepSample, impact_penalties, regulation_penalties, reward_spec,
+    touch_substep_samples, weight_vector,
 )
-from policy.vulnerability import contact_parts
+from policy.vulnerability import PartTouch, contact_parts
 
 #: Model fields that factor edits (the simulator's list) or domain randomisation write; restored at every reset.
 MODEL_FIELDS = MUTABLE_MODEL_FIELDS + RANDOMIZED_MODEL_FIELDS
@@ -144,6 +146,13 @@ class FallEnv:
     def _init_physics(self) -> None:
         n, config, robot = self.num_envs, self.config, self.robot
         self.datas = [mujoco.MjData(robot.model) for _ in range(n)]
+        # What each substep leaves, per env: the impact terms are measured from these arrays for
+        # all envs at once (part forces from the touch sensors, not the contact list).
+        model = robot.model
+        self.touch = PartTouch.from_robot(robot, self.parts)
+        self._sensordata = np.zeros((SUBSTEPS, n, model.nsensordata))
+        self._qfrc_constraint = np.zeros((SUBSTEPS, n, model.nv))
+        self._cfrc_int = np.zeros((SUBSTEPS, n, model.nbody, 6))
         self._pool = ThreadPoolExecutor(config.threads) if config.threads > 1 else None
         self._chunks = np.array_split(np.arange(n), max(1, config.threads))
         # MuJoCo steps each thread's envs on one model holding the env's own values of
@@ -176,9 +185,8 @@ class FallEnv:
         n = self.num_envs
         for data, target in zip(self.datas, targets):
             data.ctrl[self.ids] = target
-        captured: list[list] = [[None] * n for _ in range(SUBSTEPS)]
-        self._parallel(lambda k: self._step_physics(k, captured), np.arange(n))
-        samples = [measure_captured_substeps(self.robot.model, substep, self.spec) for substep in captured]
+        self._parallel(self._step_physics, np.arange(n))
+        samples = touch_substep_samples(self.touch, self._sensordata, self._qfrc_constraint, self._cfrc_int, self.spec)
         qpos = np.stack([d.qpos for d in self.datas])
         qvel = np.stack([d.qvel for d in self.datas])
         com = np.stack([d.subtree_com[self.root_body] for d in self.datas])
@@ -245,18 +253,23 @@ class FallEnv:
         return self.get_observations()
 
     # -- step -----------------------------------------------------------------------------------
-    def _step_physics(self, k: int, captured: list[list]) -> None:
-        """Env k's 4 substeps on its thread's shared model, each captured for the impact terms."""
+    def _step_physics(self, k: int) -> None:
+        """Env k's 4 substeps on its thread's shared model, each one's sensors, constraint forces
+        and cfrc_int kept for the impact terms (the model's sensors make mj_step fill cfrc_int)."""
         model, data = self._shared_of[k].use(k), self.datas[k]
-        for substep in captured:
-            mujoco.mj_step(model, data)
-            substep[k] = capture_step(model, data, self.layout)
+        sensordata, qfrc, cfrc = self._sensordata, self._qfrc_constraint, self._cfrc_int
+        step = mujoco.mj_step
+        for s in range(SUBSTEPS):
+            step(model, data)
+            sensordata[s, k] = data.sensordata
+            qfrc[s, k] = data.qfrc_constraint
+            cfrc[s, k] = data.cfrc_int
 
     def _step_all(self, actions: np.ndarray) -> None:
         """One control step of every env: targets, 4 substeps, then penalties and observations.
 
         MuJoCo steps each env (split over the worker threads); the impact terms of all envs
-        are measured together after each substep (policy.rewards.measure_captured_substeps), and the
+        are measured together after each substep (policy.rewards.touch_substep_samples), and the
         regulation terms once per step, as arrays over envs.
         """
         robot, n = self.robot, self.num_envs

@@ -20,10 +20,11 @@ import mujoco
 import numpy as np
 
 from falldata.damage.metrics import (
-    CONTACT_FORCE_EPS_N, CapturedStep, DamageLayout, capture_step, decode_contacts, joint_reaction_forces_of,
+    CONTACT_FORCE_EPS_N, CapturedStep, DamageLayout, capture_step, decode_contacts, joint_reaction_forces_from_cfrc,
+    joint_reaction_forces_of,
 )
 from policy.config import RewardConfig, RewardWeights
-from policy.vulnerability import ContactParts
+from policy.vulnerability import ContactParts, PartTouch
 
 GRAVITY_M_S2 = 9.81
 
@@ -87,6 +88,17 @@ def measure_substep(model: mujoco.MjModel, data: mujoco.MjData, spec: RewardSpec
     """The impact terms' inputs after one env's mj_step."""
     s = measure_captured_substeps(model, [capture_step(model, data, spec.layout)], spec)
     return SubstepSample(s.part_force_n[0], s.part_active[0], s.joint_reaction_n[0], s.joint_torque_nm[0])
+
+
+def touch_substep_samples(touch: PartTouch, sensordata: np.ndarray, qfrc_constraint: np.ndarray,
+                          cfrc_int: np.ndarray, spec: RewardSpec) -> list[SubstepSample]:
+    """The impact terms' inputs of n envs' S sim steps, from what MuJoCo left after each: sensordata
+    [S, n, nsensordata] (part forces from the touch sensors), qfrc_constraint [S, n, nv] and
+    cfrc_int [S, n, nbody, 6]; the same quantities as measure_captured_substeps from the contact list."""
+    force, active = touch.forces(sensordata)
+    reaction = joint_reaction_forces_from_cfrc(cfrc_int, spec.layout)
+    torque = qfrc_constraint[:, :, spec.layout.dof_adr]
+    return [SubstepSample(force[s], active[s], reaction[s], torque[s]) for s in range(len(sensordata))]
 
 
 def measure_captured_substeps(model: mujoco.MjModel, steps: Sequence[CapturedStep], spec: RewardSpec) -> SubstepSample:

@@ -52,5 +52,6 @@ def stage_scene_xml(stage: int, work_dir: Path | None = None) -> Path:
 
 
 def stage_robot(stage: int, work_dir: Path | None = None, xml: Path | None = None) -> RobotModel:
-    """The instrumented robot (falldata.sim.robot.build_robot) of a stage, PD gains of holosoma's ppo."""
-    return build_robot(NominalPolicy("ppo").contract, xml or stage_scene_xml(stage, work_dir))
+    """The instrumented robot (falldata.sim.robot.build_robot) of a stage, PD gains of holosoma's ppo,
+    with the touch sensors the protective env measures part forces by (policy.vulnerability.PartTouch)."""
+    return build_robot(NominalPolicy("ppo").contract, xml or stage_scene_xml(stage, work_dir), touch_sensors=True)

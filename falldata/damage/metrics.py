@@ -419,6 +419,12 @@ def capture_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayou
     )
 
 
+def joint_reaction_forces_from_cfrc(cfrc_int: np.ndarray, layout: DamageLayout) -> np.ndarray:
+    """[..., L] f_joint from MjData.cfrc_int [..., nbody, 6] of any leading shape (the same numbers
+    as joint_reaction_forces_of the captured steps)."""
+    return _norm3(cfrc_int[..., layout.link_body_ids, 3:6])
+
+
 def joint_reaction_forces_of(steps: Sequence[CapturedStep]) -> np.ndarray:
     """[n, L] f_joint of n captured steps: joint_reaction_forces_n of each, in one pass."""
     return _norm3(np.stack([s.joint_reaction_vector_n for s in steps]))

@@ -89,6 +89,11 @@ class RobotModel:
     torque_limit: np.ndarray               # [29] N*m
     body_mass: np.ndarray                  # [nbody] kg
     geom_names: tuple[str, ...] = field(default_factory=tuple)
+    #: With `touch_sensors` (build_robot): found + net force of *every* contact (ground, obstacles
+    #: and other robot links) of each robot body, [nbody, 4] in body_names order, and of each
+    #: protected geom, {geom id: [4]}; the protective env reads its per-part forces from them.
+    body_touch_adr: np.ndarray | None = None
+    geom_touch_adr: dict[int, np.ndarray] = field(default_factory=dict)
 
     @property
     def n_joints(self) -> int:
@@ -194,6 +199,19 @@ def _add_ground_contact_sensor(spec: mujoco.MjSpec, name: str, objtype, objname:
     )
 
 
+def _add_touch_sensors(spec: mujoco.MjSpec, body_names, protected_geoms) -> None:
+    """Contact count and net force of all contacts of each body and protected geom (dim 4): with
+    no reference object a sensor matches contacts with anything, other robot links included."""
+    def add(name: str, objtype, objname: str) -> None:
+        spec.add_sensor(name=name, type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=objtype, objname=objname,
+                        intprm=[_contact_dataspec("found force"), 3, 1])
+    for name in body_names:
+        add(f"touch_{name}", mujoco.mjtObj.mjOBJ_BODY, name)
+    for geoms in protected_geoms.values():
+        for geom in geoms:
+            add(f"touchg_{geom}", mujoco.mjtObj.mjOBJ_GEOM, geom)
+
+
 def _add_sensors(spec: mujoco.MjSpec, body_names, protected_geoms, joint_names) -> None:
     for name in body_names:
         _add_ground_contact_sensor(spec, f"contact_{name}", mujoco.mjtObj.mjOBJ_BODY, name)
@@ -218,8 +236,9 @@ def _contact_dataspec(fields: str) -> int:
 _BUILT: dict[tuple, RobotModel] = {}
 
 
-def build_robot(policy: PolicyContract, xml_path: Path | None = None) -> RobotModel:
-    """The instrumented model for `policy` from `xml_path` (default: Menagerie G1).
+def build_robot(policy: PolicyContract, xml_path: Path | None = None, touch_sensors: bool = False) -> RobotModel:
+    """The instrumented model for `policy` from `xml_path` (default: Menagerie G1); with
+    `touch_sensors`, also the all-contacts sensors of RobotModel.body_touch_adr (the protective env's).
 
     Compiled once per process and input (~1 s); every call returns its own copy (~0.06 s), so
     that no caller sees another's edits."""
@@ -227,15 +246,15 @@ def build_robot(policy: PolicyContract, xml_path: Path | None = None) -> RobotMo
     try:
         stat = xml_path.stat()
     except OSError:
-        return _compile_robot(policy, xml_path)             # its error message is _compile_robot's
+        return _compile_robot(policy, xml_path, touch_sensors)   # its error message is _compile_robot's
     key = (str(xml_path.resolve()), stat.st_mtime_ns, stat.st_size, policy.sha256, policy.dof_names,
-           policy.kp.tobytes(), policy.kd.tobytes(), np.asarray(policy.default_joint_pos).tobytes())
+           policy.kp.tobytes(), policy.kd.tobytes(), np.asarray(policy.default_joint_pos).tobytes(), touch_sensors)
     if key not in _BUILT:
-        _BUILT[key] = _compile_robot(policy, xml_path)
+        _BUILT[key] = _compile_robot(policy, xml_path, touch_sensors)
     return copy.deepcopy(_BUILT[key])
 
 
-def _compile_robot(policy: PolicyContract, xml_path: Path) -> RobotModel:
+def _compile_robot(policy: PolicyContract, xml_path: Path, touch_sensors: bool = False) -> RobotModel:
     spec = _load_spec(xml_path)
     try:
         base_hash = model_hash(spec.copy().compile() if hasattr(spec, "copy") else spec.compile())
@@ -262,6 +281,8 @@ def _compile_robot(policy: PolicyContract, xml_path: Path) -> RobotModel:
     protected = {part: geoms for part, geoms in protected.items() if geoms}
     _add_trip_slots(spec)
     _add_sensors(spec, robot_bodies, protected, policy.dof_names)
+    if touch_sensors:
+        _add_touch_sensors(spec, robot_bodies, protected)
     try:
         model = spec.compile()
     except Exception as exc:
@@ -316,4 +337,7 @@ def _compile_robot(policy: PolicyContract, xml_path: Path) -> RobotModel:
         torque_limit=model.jnt_actfrcrange[joint_ids, 1].copy(),
         body_mass=model.body_mass[body_ids].copy(),
         geom_names=tuple(model.geom(i).name for i in range(model.ngeom)),
+        body_touch_adr=np.stack([sensor_adr(f"touch_{n}", 4) for n in robot_bodies]) if touch_sensors else None,
+        geom_touch_adr={mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g): sensor_adr(f"touchg_{g}", 4)
+                        for geoms in protected.values() for g in geoms} if touch_sensors else {},
     )

@@ -197,6 +197,56 @@ def test_capsule_scene_collides_every_collision_geom_with_the_floor(capsule_robo
     assert set(capsule_robot.protected_names) == {"head", "left_hand", "right_hand"}
 
 
+def _touch_and_contact_list_samples(robot, pool, n_envs: int, steps: int):
+    """Step a FallEnv's envs with the PD held at the default pose (they fall), and give, per
+    substep, the impact inputs from the touch sensors and from the contact list of the same step."""
+    from falldata.damage.metrics import capture_step
+    from falldata.sim.robot import SUBSTEPS
+    from policy.rewards import measure_captured_substeps, touch_substep_samples
+
+    env = FallEnv(replace(quiet_config(), num_envs=n_envs, episode_steps=steps + 1), pool, robot)
+    pairs = []
+    for _ in range(steps):
+        sensordata, qfrc = env._sensordata, env._qfrc_constraint
+        captured = [[None] * n_envs for _ in range(SUBSTEPS)]
+        for k, data in enumerate(env.datas):
+            data.ctrl[env.ids] = env.default_q
+            for s in range(SUBSTEPS):
+                model = env.models[k]
+                mujoco.mj_step(model, data)
+                sensordata[s, k], qfrc[s, k], env._cfrc_int[s, k] = data.sensordata, data.qfrc_constraint, data.cfrc_int
+                captured[s][k] = capture_step(model, data, env.layout)
+        touch = touch_substep_samples(env.touch, sensordata, qfrc, env._cfrc_int, env.spec)
+        pairs += [(touch[s], measure_captured_substeps(robot.model, captured[s], env.spec)) for s in range(SUBSTEPS)]
+    return env, pairs
+
+
+@pytest.mark.parametrize("which", ["capsule", "g1"])
+def test_touch_sensors_give_the_contact_lists_part_forces(which, capsule_robot, pool):
+    """The env measures part forces from the touch sensors: the contact list's numbers, on the
+    capsule G1 (floor pairs) and on the mesh G1 (its head is a geom on torso_link, a part of its own)."""
+    if which == "g1":
+        robot = stage_robot(2)
+        pool = stage_one_pool(robot, 8, 1, default_joint_pos(robot))
+    else:
+        robot = capsule_robot
+    env, pairs = _touch_and_contact_list_samples(robot, pool, 4, 30)
+    peak = {}
+    for touch, listed in pairs:
+        np.testing.assert_allclose(touch.part_force_n, listed.part_force_n, rtol=1e-12, atol=1e-9)
+        np.testing.assert_array_equal(touch.part_active, listed.part_active)
+        np.testing.assert_array_equal(touch.joint_reaction_n, listed.joint_reaction_n)
+        np.testing.assert_array_equal(touch.joint_torque_nm, listed.joint_torque_nm)
+        for p in np.flatnonzero(listed.part_active.any(axis=0)):
+            peak[env.parts.names[p]] = max(peak.get(env.parts.names[p], 0.0), float(listed.part_force_n[:, p].max()))
+    # The falls hit the ground with more than the feet, hard: the comparison covers impacts.
+    assert len(peak) >= 4 and max(peak.values()) > 500.0, peak
+    if which == "g1":
+        assert "torso_link" in env.parts.names and "head_link" in env.parts.names
+        torso = env.parts.names.index("torso_link")
+        assert (env.touch.matrix[torso] < 0).any()          # the torso's sensor less the head geom's
+
+
 def test_env_reset_reproduces_the_stored_state(capsule_robot, pool):
     env = FallEnv(quiet_config(), pool, capsule_robot)
     for k in range(env.num_envs):
