@@ -17,7 +17,8 @@ control step's `physics_state`), one run prints:
     to (b) at nthread 1 and its own unit: the generation pipeline (the run that recorded the
     states), and from T falling states (the falls' last 0.3 s before impact, as Stage II init
     states): eval-damage trials (rollout_protective_episodes under damping and the shipped
-    protective policy), the protective-policy env (FallEnv, 64 envs, threads 1 and 2) and, with --predictor, the whole
+    protective policy), the protective-policy env (FallEnv, 64 envs: every env on serial mj_step, then on
+    mujoco.batch with nthread 1 and 2; best of 3 runs of 120 steps) and, with --predictor, the whole
     `simulate --protect` verb under the shipped policy (twins, protected run, switch states,
     damage) with every protected episode re-simulated and with only the engaged ones, each
     next to the issue-13 figure it replaces;
@@ -212,8 +213,10 @@ def eval_damage_rate(robot, picks: np.ndarray) -> tuple[float, float]:
     return trials / seconds, sim_steps / seconds
 
 
-def env_rate(states: np.ndarray, threads: int, n_steps: int = 80) -> float:
-    """Env steps/s of the protective-policy env (stage 2, 64 envs) from the given states."""
+def env_rate(states: np.ndarray, threads: int, serial: bool = False, n_steps: int = 120, repeats: int = 3) -> float:
+    """Env steps/s of the protective-policy env (stage 2, 64 envs) from the given states, the best
+    of `repeats` runs of `n_steps` (3 episodes of 40 steps, resets included); `serial`: every env
+    on MuJoCo's serial mj_step (the engine a terrain-trip env uses) instead of mujoco.batch."""
     robot = stage_robot(2)
     n = len(states)
     pool = InitPool(states, np.zeros((n, PROTECTIVE_HISTORY, PROTECTIVE_FRAME_DIM)), ["[]"] * n,
@@ -221,12 +224,18 @@ def env_rate(states: np.ndarray, threads: int, n_steps: int = 80) -> float:
     env = FallEnv(EnvConfig(stage=2, num_envs=64, threads=threads), pool, robot)
     generator = torch.Generator().manual_seed(0)
     actions = [torch.randn(64, PROTECTIVE_ACTION_DIM, generator=generator) * 0.5 for _ in range(n_steps)]
-    began = time.perf_counter()
-    for action in actions:
-        env.step(action)
-    seconds = time.perf_counter() - began
+    best = np.inf
+    for _ in range(repeats):
+        env.reset()
+        env.on_batch[:] = not serial
+        began = time.perf_counter()
+        for action in actions:
+            env.step(action)
+            if serial:
+                env.on_batch[:] = False             # a reset puts the env back on the batch
+        best = min(best, time.perf_counter() - began)
     env.close()
-    return n_steps * 64 / seconds
+    return n_steps * 64 / best
 
 
 def closed_loop_rates(predictor_run: str, episodes: int, workers: int) -> dict[bool, tuple[float, dict[str, float]]]:
@@ -315,11 +324,14 @@ def main(argv=None) -> int:
     trials_per_s, trial_steps_per_s = eval_damage_rate(robot, picks)
     _row("    eval-damage", trial_steps_per_s, limit, f"{trials_per_s:.1f} trials/s, "
          f"{trial_steps_per_s / held:.2f}x of bare held", BEFORE["eval-damage"])
+    serial_env = env_rate(picks, 1, serial=True)
+    _row("    protective env, serial mj_step", serial_env * SUBSTEPS, limit,
+         f"{serial_env:,.0f} env steps/s, {serial_env * SUBSTEPS / held:.2f}x of bare held", BEFORE["protective env"])
     for threads in (1, 2):
         env_steps_per_s = env_rate(picks, threads)
-        _row(f"    protective env, {threads} thread{'s' if threads > 1 else ''}", env_steps_per_s * SUBSTEPS, limit,
-             f"{env_steps_per_s:,.0f} env steps/s, {env_steps_per_s * SUBSTEPS / held:.2f}x of bare held",
-             BEFORE["protective env"])
+        _row(f"    protective env, batch {threads} thread{'s' if threads > 1 else ''}", env_steps_per_s * SUBSTEPS,
+             limit, f"{env_steps_per_s:,.0f} env steps/s = {env_steps_per_s / 1290:.2f}x the issue's 1,290, "
+             f"{env_steps_per_s / serial_env:.2f}x serial", "target >= 3x")
     shared, own = round_robin_rate(robot, picks, True), round_robin_rate(robot, picks, False)
     print(f"(f) {args.trials} envs in turn, held ctrl: one shared model {shared:,.0f} sim steps/s, one model copy "
           f"per env {own:,.0f} ({own / shared:.2f}x; the copies' memory is {robot.model.nbuffer / 1e6:.0f} MB each)")

@@ -32,6 +32,7 @@ from dataclasses import asdict
 
 import mujoco
 import numpy as np
+from mujoco.batch import Batch
 import torch
 from tensordict import TensorDict
 
@@ -58,6 +59,12 @@ from policy.vulnerability import PartTouch, contact_parts
 
 #: Model fields that factor edits (the simulator's list) or domain randomisation write; restored at every reset.
 MODEL_FIELDS = MUTABLE_MODEL_FIELDS + RANDOMIZED_MODEL_FIELDS
+#: The ones a mujoco.batch simulation can hold per env (not the heightfield: asset data, shared).
+BATCH_FIELDS = tuple(f for f in MODEL_FIELDS if f != "hfield_data")
+#: What the batch records after every substep, for the impact terms.
+RECORDED = ("sensordata", "qfrc_constraint", "cfrc_int")
+#: The state a batch simulation continues from (mj_step's whole input).
+BATCH_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 N_IMPACT = len(IMPACT_TERMS)
 ARM_JOINT_WORDS = ("shoulder", "elbow", "wrist")         # the 14 arm joints' names contain one of these
 
@@ -142,70 +149,104 @@ class FallEnv:
         self._init_physics()
         self.reset_envs(np.arange(n))
 
-    # -- the physics engine (MuJoCo on CPU threads here; policy.warp_env replaces these four) -----
+    # -- the physics engine (mujoco.batch on CPU threads here; policy.warp_env replaces these four) --
     def _init_physics(self) -> None:
         n, config, robot = self.num_envs, self.config, self.robot
-        self.datas = [mujoco.MjData(robot.model) for _ in range(n)]
-        # What each substep leaves, per env: the impact terms are measured from these arrays for
-        # all envs at once (part forces from the touch sensors, not the contact list).
         model = robot.model
         self.touch = PartTouch.from_robot(robot, self.parts)
-        self._sensordata = np.zeros((SUBSTEPS, n, model.nsensordata))
-        self._qfrc_constraint = np.zeros((SUBSTEPS, n, model.nv))
-        self._cfrc_int = np.zeros((SUBSTEPS, n, model.nbody, 6))
-        self._pool = ThreadPoolExecutor(config.threads) if config.threads > 1 else None
-        self._chunks = np.array_split(np.arange(n), max(1, config.threads))
-        # MuJoCo steps each thread's envs on one model holding the env's own values of
-        # MODEL_FIELDS (falldata.sim.shared_model): one model per thread in the caches and in
-        # memory, not one 80 MB copy per env. Resets build an env's edits on a scratch copy.
-        shared = [SharedModel(robot.model, n, MODEL_FIELDS) for _ in self._chunks]
-        self._shared_of = [None] * n
-        for chunk, model in zip(self._chunks, shared):
-            for k in chunk:
-                self._shared_of[k] = model
+        # MuJoCo's threaded batch steps the envs: one persistent simulation per env, its own
+        # values of BATCH_FIELDS expanded per simulation, all substeps of a control step in one
+        # call that releases the GIL and records what the impact terms read after each substep.
+        self._batch = Batch(model, n, nthread=max(1, config.threads), persistent=True)
+        self._batch_fields = {f: self._batch.expand(f) for f in BATCH_FIELDS}
+        self._batch_qpos, self._batch_qvel = self._batch.bind("qpos"), self._batch.bind("qvel")
+        self._batch_ctrl, self._batch_com = self._batch.bind("ctrl"), self._batch.bind("subtree_com")
+        # What each substep leaves, per env ([N, SUBSTEPS, ...], rollout's layout): the impact
+        # terms are measured from these for all envs at once (part forces from the touch sensors).
+        self._records = {"sensordata": np.zeros((n, SUBSTEPS, model.nsensordata)),
+                         "qfrc_constraint": np.zeros((n, SUBSTEPS, model.nv)),
+                         "cfrc_int": np.zeros((n, SUBSTEPS, model.nbody, 6))}
+        # An env whose state has a terrain trip needs its own heightfield, asset data that the
+        # batch's simulations share: it steps on MuJoCo's serial mj_step instead, on a model
+        # holding its MODEL_FIELDS (falldata.sim.shared_model), with the same numbers.
+        self.on_batch = np.zeros(n, dtype=bool)
+        self._rollout_thread = ThreadPoolExecutor(1)
+        self.datas = [mujoco.MjData(model) for _ in range(n)]
+        self._serial = SharedModel(model, n, MODEL_FIELDS)
+        self._shared_of = [self._serial] * n
         self.models = EnvModels(self._shared_of)
 
     def _load_env(self, k: int, model: mujoco.MjModel, state: np.ndarray) -> mujoco.MjData:
         """Env k steps with `model`'s MODEL_FIELDS and starts from `state` (PHYSICS_STATE_SPEC);
         returns an MjData holding that state after mj_forward (for the first frames)."""
         data = self.datas[k]
-        self._shared_of[k].load_from(k, model)           # env k steps with these values from now on
+        self._serial.load_from(k, model)                  # env k's values, for EnvModels and serial steps
         mujoco.mj_resetData(model, data)
         mujoco.mj_setState(model, data, state, PHYSICS_STATE_SPEC)
         mujoco.mj_forward(model, data)
+        self.on_batch[k] = np.array_equal(model.hfield_data, self._pristine["hfield_data"])
+        if self.on_batch[k]:
+            for f, values in self._batch_fields.items():
+                values[k] = getattr(model, f)
+            self._batch.reset([k], stage=mujoco.mjtStage.mjSTAGE_NONE)      # fresh warnings, as mj_resetData
+            mujoco.mj_getState(model, data, self._batch.state[k], BATCH_STATE)
         return data
 
     def _current_q(self) -> np.ndarray:
         """[N, J] joint positions now."""
-        return np.stack([d.qpos[self.robot.qpos_adr] for d in self.datas])
+        return self.qpos()[:, self.robot.qpos_adr]
+
+    def qpos(self) -> np.ndarray:
+        """[N, nq] every env's qpos now (a copy)."""
+        qpos = self._batch_qpos.copy()
+        for k in np.flatnonzero(~self.on_batch):
+            qpos[k] = self.datas[k].qpos
+        return qpos
+
+    def pd_targets(self) -> np.ndarray:
+        """[N, J] the PD targets every env holds now (a copy)."""
+        targets = self._batch_ctrl[:, self.ids]
+        for k in np.flatnonzero(~self.on_batch):
+            targets[k] = self.datas[k].ctrl[self.ids]
+        return targets
 
     def _physics_step(self, targets: np.ndarray) -> tuple[list[SubstepSample], np.ndarray, np.ndarray, np.ndarray]:
         """Hold PD targets [N, J] over the substeps: (a SubstepSample of all envs per substep,
         qpos [N, nq], qvel [N, nv], the root body's subtree CoM [N, 3] of the last substep)."""
-        n = self.num_envs
-        for data, target in zip(self.datas, targets):
-            data.ctrl[self.ids] = target
-        self._parallel(self._step_physics, np.arange(n))
-        samples = touch_substep_samples(self.touch, self._sensordata, self._qfrc_constraint, self._cfrc_int, self.spec)
-        qpos = np.stack([d.qpos for d in self.datas])
-        qvel = np.stack([d.qvel for d in self.datas])
-        com = np.stack([d.subtree_com[self.root_body] for d in self.datas])
+        n, records = self.num_envs, self._records
+        batched, serial = np.flatnonzero(self.on_batch), np.flatnonzero(~self.on_batch)
+        if len(batched) == n:
+            self._batch_ctrl[:, self.ids] = targets                             # held over the substeps
+            self._batch.rollout(SUBSTEPS, record=RECORDED, out=records)
+        else:
+            # The batch's call releases the GIL: the serial envs step meanwhile, in this thread.
+            self._batch_ctrl[np.ix_(batched, self.ids)] = targets[batched]
+            rollout = self._rollout_thread.submit(self._batch.rollout, SUBSTEPS, record=RECORDED, ids=batched) \
+                if len(batched) else None
+            for k in serial:
+                self.datas[k].ctrl[self.ids] = targets[k]
+                self._step_serial(int(k))
+            if rollout is not None:
+                for name, values in rollout.result().items():
+                    records[name][batched] = values
+        samples = touch_substep_samples(self.touch, *(records[name].swapaxes(0, 1) for name in RECORDED), self.spec)
+        qpos, qvel = self._batch_qpos.copy(), self._batch_qvel.copy()
+        com = self._batch_com[:, self.root_body].copy()
+        for k in serial:
+            data = self.datas[k]
+            qpos[k], qvel[k], com[k] = data.qpos, data.qvel, data.subtree_com[self.root_body]
         return samples, qpos, qvel, com
 
-    # -- plumbing -------------------------------------------------------------------------------
-    def _parallel(self, fn, envs) -> None:
-        envs = np.asarray(envs)
-        if self._pool is None or len(envs) < 2:
-            for k in envs:
-                fn(int(k))
-            return
-        chunks = [c for c in np.array_split(envs, len(self._chunks)) if len(c)]
-        for f in [self._pool.submit(lambda c=c: [fn(int(k)) for k in c]) for c in chunks]:
-            f.result()
+    def _step_serial(self, k: int) -> None:
+        """Env k's substeps on MuJoCo's serial step, recorded as the batch records them."""
+        model, data = self._serial.use(k), self.datas[k]
+        sensordata, qfrc, cfrc = (self._records[name][k] for name in RECORDED)
+        for s in range(SUBSTEPS):
+            mujoco.mj_step(model, data)
+            sensordata[s], qfrc[s], cfrc[s] = data.sensordata, data.qfrc_constraint, data.cfrc_int
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
+        self._rollout_thread.shutdown()
 
     # -- reset ----------------------------------------------------------------------------------
     def reset_envs(self, envs) -> None:
@@ -253,18 +294,6 @@ class FallEnv:
         return self.get_observations()
 
     # -- step -----------------------------------------------------------------------------------
-    def _step_physics(self, k: int) -> None:
-        """Env k's 4 substeps on its thread's shared model, each one's sensors, constraint forces
-        and cfrc_int kept for the impact terms (the model's sensors make mj_step fill cfrc_int)."""
-        model, data = self._shared_of[k].use(k), self.datas[k]
-        sensordata, qfrc, cfrc = self._sensordata, self._qfrc_constraint, self._cfrc_int
-        step = mujoco.mj_step
-        for s in range(SUBSTEPS):
-            step(model, data)
-            sensordata[s, k] = data.sensordata
-            qfrc[s, k] = data.qfrc_constraint
-            cfrc[s, k] = data.cfrc_int
-
     def _step_all(self, actions: np.ndarray) -> None:
         """One control step of every env: targets, 4 substeps, then penalties and observations.
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from falldata.contracts.attitude import roll_pitch_gravity
 from falldata.contracts.protective import (
-    FRAME_SLICES, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, frame_from_data, protective_frame,
+    FRAME_SLICES, PROTECTIVE_FRAME_DIM, PROTECTIVE_HISTORY, frame_from_data,
 )
 from policy.config import NoiseConfig
 
@@ -33,14 +33,23 @@ def noisy_frame(data: mujoco.MjData, qpos_adr, dof_adr, default_q, action, noise
                 rng: np.random.Generator) -> np.ndarray:
     if not noise.enabled:
         return clean_frame(data, qpos_adr, dof_adr, default_q, action)
-    n = len(qpos_adr)
-    quat = data.qpos[3:7] + rng.uniform(-noise.quat, noise.quat, 4)
-    quat /= np.linalg.norm(quat)
-    out = protective_frame(quat, data.qvel[3:6] + rng.uniform(-noise.ang_vel_rad_s, noise.ang_vel_rad_s, 3),
-                           data.qpos[qpos_adr] - default_q + rng.uniform(-noise.joint_pos_rad, noise.joint_pos_rad, n),
-                           data.qvel[dof_adr] + rng.uniform(-noise.joint_vel_rad_s, noise.joint_vel_rad_s, n), action)
-    out[FRAME_SLICES["projected_gravity"]] += rng.uniform(-noise.gravity, noise.gravity, 3)
-    return out
+    noisy, _ = frames_batch(data.qpos[None], data.qvel[None], qpos_adr, dof_adr, default_q,
+                            np.asarray(action)[None], noise, [rng])
+    return noisy[0]
+
+
+def _noise_bounds(noise: NoiseConfig, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high - low) of one frame's uniform draws, in their order: quaternion (4), angular
+    velocity (3), joint position (J), joint velocity (J), projected gravity (3)."""
+    half = np.concatenate([np.full(4, noise.quat), np.full(3, noise.ang_vel_rad_s), np.full(n_joints, noise.joint_pos_rad),
+                           np.full(n_joints, noise.joint_vel_rad_s), np.full(3, noise.gravity)])
+    return -half, half - (-half)
+
+
+def _unit_quat(quat: np.ndarray) -> np.ndarray:
+    """quat [..., 4] / |quat|, the same operations for any leading shape."""
+    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
+    return quat / np.sqrt(w * w + x * x + y * y + z * z)[..., None]
 
 
 def frames_batch(qpos: np.ndarray, qvel: np.ndarray, qpos_adr, dof_adr, default_q, actions: np.ndarray,
@@ -57,14 +66,13 @@ def frames_batch(qpos: np.ndarray, qvel: np.ndarray, qpos_adr, dof_adr, default_
     if not noise.enabled:
         return clean.copy(), clean
     n, j = len(qpos), len(qpos_adr)
-    quat, d_ang, d_q, d_dq, d_g = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, j)), np.empty((n, j)), np.empty((n, 3))
-    for k, rng in enumerate(rngs):         # noisy_frame's draws, in its order
-        quat[k] = qpos[k, 3:7] + rng.uniform(-noise.quat, noise.quat, 4)
-        quat[k] /= np.linalg.norm(quat[k])
-        d_ang[k] = rng.uniform(-noise.ang_vel_rad_s, noise.ang_vel_rad_s, 3)
-        d_q[k] = rng.uniform(-noise.joint_pos_rad, noise.joint_pos_rad, j)
-        d_dq[k] = rng.uniform(-noise.joint_vel_rad_s, noise.joint_vel_rad_s, j)
-        d_g[k] = rng.uniform(-noise.gravity, noise.gravity, 3)
+    low, width = _noise_bounds(noise, j)
+    u = np.empty((n, len(low)))
+    for k, rng in enumerate(rngs):         # each env's own generator: one call per env and frame
+        rng.random(out=u[k])
+    draws = low + width * u                # what rng.uniform(low, high) gives: low + (high - low) * u
+    d_quat, d_ang, d_q, d_dq, d_g = np.split(draws, np.cumsum([4, 3, j, j]), axis=1)
+    quat = _unit_quat(qpos[:, 3:7] + d_quat)
     noisy = frames(quat, ang_vel + d_ang, q_rel + d_q, dq + d_dq)
     noisy[:, FRAME_SLICES["projected_gravity"]] += d_g
     return noisy, clean

@@ -205,18 +205,20 @@ def _touch_and_contact_list_samples(robot, pool, n_envs: int, steps: int):
     from policy.rewards import measure_captured_substeps, touch_substep_samples
 
     env = FallEnv(replace(quiet_config(), num_envs=n_envs, episode_steps=steps + 1), pool, robot)
+    model = robot.model
+    sensordata = np.zeros((SUBSTEPS, n_envs, model.nsensordata))
+    qfrc, cfrc = np.zeros((SUBSTEPS, n_envs, model.nv)), np.zeros((SUBSTEPS, n_envs, model.nbody, 6))
     pairs = []
     for _ in range(steps):
-        sensordata, qfrc = env._sensordata, env._qfrc_constraint
         captured = [[None] * n_envs for _ in range(SUBSTEPS)]
         for k, data in enumerate(env.datas):
             data.ctrl[env.ids] = env.default_q
             for s in range(SUBSTEPS):
                 model = env.models[k]
                 mujoco.mj_step(model, data)
-                sensordata[s, k], qfrc[s, k], env._cfrc_int[s, k] = data.sensordata, data.qfrc_constraint, data.cfrc_int
+                sensordata[s, k], qfrc[s, k], cfrc[s, k] = data.sensordata, data.qfrc_constraint, data.cfrc_int
                 captured[s][k] = capture_step(model, data, env.layout)
-        touch = touch_substep_samples(env.touch, sensordata, qfrc, env._cfrc_int, env.spec)
+        touch = touch_substep_samples(env.touch, sensordata, qfrc, cfrc, env.spec)
         pairs += [(touch[s], measure_captured_substeps(robot.model, captured[s], env.spec)) for s in range(SUBSTEPS)]
     return env, pairs
 
@@ -247,6 +249,45 @@ def test_touch_sensors_give_the_contact_lists_part_forces(which, capsule_robot, 
         assert (env.touch.matrix[torso] < 0).any()          # the torso's sensor less the head geom's
 
 
+def _with_terrain_trips(pool, rows):
+    """`pool` whose states `rows` carry a foot trip's heightfield (bumps ahead of the robot)."""
+    from falldata.sim.robot import HFIELD_ROWS
+
+    bumps = np.zeros((HFIELD_ROWS, HFIELD_ROWS), dtype=np.float32)
+    bumps[20:28, 20:28] = 1.0
+    trip = json.dumps([{"name": "foot_trip", "onset_s": 0.0, "params": {}, "realized": {"geometry": {
+        "boxes": [], "heightfield": {"pos": [0.3, 0.0, 0.0], "quat": [1.0, 0.0, 0.0, 0.0], "max_height_m": 0.1,
+                                     "bumps": bumps.ravel().tolist()}}}}])
+    factors = list(pool.factors_json)
+    for r in rows:
+        factors[r] = trip
+    return replace(pool, factors_json=factors, time_s=np.ones(len(pool)))
+
+
+def test_batch_stepping_gives_the_serial_steps_numbers(capsule_robot, pool):
+    """mujoco.batch steps the envs (a terrain-trip env on the serial mj_step, its heightfield being
+    the batch's shared asset data): observations, rewards and peaks bit for bit those of
+    stepping every env on mj_step, over whole episodes and the resets after them."""
+    config = replace(quiet_config(), num_envs=6, episode_steps=12, randomization=RandomizationConfig())
+    mixed = _with_terrain_trips(pool, range(0, len(pool), 3))
+    env, serial = FallEnv(config, mixed, capsule_robot), FallEnv(config, mixed, capsule_robot)
+    assert 0 < env.on_batch.sum() < env.num_envs                # both engines at work
+    serial.on_batch[:] = False                                  # every env on mj_step (the reset state is in datas)
+    generator = torch.Generator().manual_seed(0)
+    for step in range(30):
+        if step == 12:                                          # after the first resets
+            assert 0 < env.on_batch.sum() < env.num_envs
+        actions = torch.randn(6, 29, generator=generator)
+        obs, rewards, dones, _ = env.step(actions)
+        obs_s, rewards_s, dones_s, _ = serial.step(actions)
+        serial.on_batch[:] = False                              # a reset puts envs back on the batch
+        np.testing.assert_array_equal(rewards.numpy(), rewards_s.numpy())
+        np.testing.assert_array_equal(obs["critic"].numpy(), obs_s["critic"].numpy())
+        np.testing.assert_array_equal(env.episode_peak_force, serial.episode_peak_force)
+        np.testing.assert_array_equal(env.penalties, serial.penalties)
+    assert env.episode_peak_force.max() > 100.0                 # the falls hit the ground
+
+
 def test_env_reset_reproduces_the_stored_state(capsule_robot, pool):
     env = FallEnv(quiet_config(), pool, capsule_robot)
     for k in range(env.num_envs):
@@ -258,7 +299,7 @@ def test_env_reset_reproduces_the_stored_state(capsule_robot, pool):
     for _ in range(env.max_episode_length - 1):
         _, rew, done, _ = env.step(torch.zeros(2, 29))
         assert not done.any() and (rew <= 0).all()
-    assert all(d.qpos[2] > 0.05 for d in env.datas)        # fallen, not through the floor
+    assert (env.qpos()[:, 2] > 0.05).all()                  # fallen, not through the floor
     _, _, done, _ = env.step(torch.zeros(2, 29))
     assert done.all() and (env.episode_length_buf == 0).all()
 
@@ -318,19 +359,19 @@ def test_exported_onnx_acts_like_the_torch_actor_under_the_contract(capsule_robo
 
 def test_env_targets_are_bounded_by_the_joint_velocity_limits(capsule_robot, pool):
     env = FallEnv(quiet_config(), pool, capsule_robot)
-    robot, data = capsule_robot, env.datas[0]
-    q = data.qpos[robot.qpos_adr].copy()
+    robot = capsule_robot
+    q = env.qpos()[0, robot.qpos_adr]
     v = joint_velocity_limits(robot)
     env.step(torch.full((2, 29), 100.0))                  # far beyond both bounds
-    target = data.ctrl[env.ids]
+    target = env.pd_targets()[0]
     low, high = robot.joint_range[:, 0], robot.joint_range[:, 1]
     np.testing.assert_array_equal(target, np.clip(q + v * 0.02, low, high))
     free = q + v * 0.02 <= high
     assert free.sum() >= 15
     np.testing.assert_array_equal(target[free], (q + v * 0.02)[free])      # exactly q + v_max * dt
-    q = data.qpos[robot.qpos_adr].copy()
+    q = env.qpos()[0, robot.qpos_adr]
     env.step(torch.full((2, 29), -100.0))
-    np.testing.assert_array_equal(data.ctrl[env.ids], np.clip(q - v * 0.02, low, high))
+    np.testing.assert_array_equal(env.pd_targets()[0], np.clip(q - v * 0.02, low, high))
 
 
 def test_env_keeps_the_dynamics_mismatch_gain_scale(capsule_robot, pool):
@@ -472,6 +513,7 @@ def test_split_init_cli_puts_each_episode_on_one_side_and_refuses_to_overwrite(t
 def test_frames_of_all_envs_at_once_are_each_envs_frame_with_its_own_draws():
     # The env builds every env's actor (noisy) and critic (clean) frames in one pass; row k must
     # be noisy_frame / clean_frame of env k with its own generator, drawn in the same order.
+    from falldata.contracts.protective import FRAME_SLICES, protective_frame
     from policy.observations import clean_frame, frames_batch, noisy_frame
 
     model = mujoco.MjModel.from_xml_string("""
@@ -496,6 +538,16 @@ def test_frames_of_all_envs_at_once_are_each_envs_frame_with_its_own_draws():
     for k, d in enumerate(datas):
         alone = noisy_frame(d, qpos_adr, dof_adr, default_q, actions[k], noise, np.random.default_rng(10 + k))
         assert np.array_equal(noisy[k], alone)
+        # The paper's noise drawn term by term, one rng.uniform call each (the draws' order).
+        rng = np.random.default_rng(10 + k)
+        quat = d.qpos[3:7] + rng.uniform(-noise.quat, noise.quat, 4)
+        quat = quat / np.sqrt(quat[0] * quat[0] + quat[1] * quat[1] + quat[2] * quat[2] + quat[3] * quat[3])
+        ang_vel = d.qvel[3:6] + rng.uniform(-noise.ang_vel_rad_s, noise.ang_vel_rad_s, 3)
+        q_rel = d.qpos[qpos_adr] - default_q + rng.uniform(-noise.joint_pos_rad, noise.joint_pos_rad, 2)
+        dq = d.qvel[dof_adr] + rng.uniform(-noise.joint_vel_rad_s, noise.joint_vel_rad_s, 2)
+        expected = protective_frame(quat, ang_vel, q_rel, dq, actions[k])
+        expected[FRAME_SLICES["projected_gravity"]] += rng.uniform(-noise.gravity, noise.gravity, 3)
+        np.testing.assert_array_equal(noisy[k], expected)
         assert np.array_equal(clean[k], clean_frame(d, qpos_adr, dof_adr, default_q, actions[k]))
     assert not np.array_equal(noisy, clean)            # the noise is on
     off = replace(noise, enabled=False)
