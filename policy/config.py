@@ -138,7 +138,7 @@ class EnvConfig:
     #: frames (real pre-switch frames for dataset states); the rest fill the history with
     #: the switch frame, as falldata.protect.controllers.OnnxController does at deployment.
     stored_history_prob: float = 0.5
-    threads: int = 2                                # worker threads stepping env chunks (mj_step drops the GIL)
+    threads: int = 2                                # mujoco.batch threads stepping the envs (GIL released)
     seed: int = 0
     #: Physics engine: "cpu" (MuJoCo, `threads` threads) or "warp" (MuJoCo Warp on the default
     #: Warp device, CUDA when present: policy.warp_env; needs the `falldata[gpu]` extra).

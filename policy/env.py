@@ -1,8 +1,7 @@
 """FallEnv: N MuJoCo protective episodes stepped in lockstep, as an rsl_rl VecEnv.
 
 Each env has its own values of the model fields that domain randomisation, the init state's
-factor edits and the PD gains change, held by its thread's one shared model
-(falldata.sim.shared_model; no 80 MB copy per env). A control step is 50 Hz: the
+factor edits and the PD gains change (no 80 MB model copy per env). A control step is 50 Hz: the
 action (29) becomes joint position targets target = q_default + action_scale * a with a
 bounded so that every target lies inside the joint's position range (the same bound is
 inside the exported ONNX graph, see policy/export.py), and the target then bounded by the
@@ -14,13 +13,18 @@ applies the same bound when deployed). Then 4 sim steps of 5 ms with the robot's
 domain randomisation's scales and, for a state of an episode with dynamics mismatch, that
 mismatch's stiffness/damping scales (as falldata.protect.rollout.rollout_protective_episode does).
 Episodes are the paper's fixed 40 control steps from an init state; the episode end is
-terminal (the fall is over: no bootstrap). MuJoCo steps the envs in a loop split over
-`threads` worker threads (mj_step releases the GIL), each thread's envs on one shared model
-holding the env's own edited fields (falldata.sim.shared_model); everything else (targets,
-the reward terms of every substep, regulation terms) runs once per step over all envs as arrays.
-After each substep an env keeps only three MjData arrays (sensordata, qfrc_constraint,
-cfrc_int): the part forces of the impact terms come from the robot's touch sensors
-(policy.vulnerability.PartTouch), the contact list's numbers without reading the contact list.
+terminal (the fall is over: no bootstrap).
+
+Engine: the envs are the persistent simulations of one `mujoco.batch.Batch` (each env's
+edited fields expanded per simulation); a control step is one `Batch.rollout` of the 4
+substeps on `threads` C++ threads, with the GIL released, recording sensordata,
+qfrc_constraint and cfrc_int after each substep. That is all the impact terms need: the part
+forces come from the robot's touch sensors (policy.vulnerability.PartTouch), the contact
+list's numbers without the contact list. An env whose state has a terrain trip (a per-env
+heightfield, asset data that the batch's simulations share) steps on serial mj_step at the
+same time, on a model holding its fields (falldata.sim.shared_model), with the same numbers.
+Everything else (targets, the reward terms of every substep, regulation terms, observations)
+runs once per step over all envs as arrays.
 """
 
 from __future__ import annotations
@@ -297,7 +301,7 @@ class FallEnv:
     def _step_all(self, actions: np.ndarray) -> None:
         """One control step of every env: targets, 4 substeps, then penalties and observations.
 
-        MuJoCo steps each env (split over the worker threads); the impact terms of all envs
+        MuJoCo steps every env (the batch's threads); the impact terms of all envs
         are measured together after each substep (policy.rewards.touch_substep_samples), and the
         regulation terms once per step, as arrays over envs.
         """

@@ -1,8 +1,9 @@
 """ProcessFallEnv: FallEnv's envs split over worker processes (one per CPU core).
 
-Python-side per-step work (contact decoding, rewards, observations) holds the GIL, so
-threads do not scale; each worker process owns a FallEnv over a slice of the envs (its own
-seed stream) and the parent concatenates. Same VecEnv interface as FallEnv.
+Each worker process owns a FallEnv over a slice of the envs (its own seed stream, one MuJoCo
+thread) and the parent concatenates. Same VecEnv interface as FallEnv. Since FallEnv steps on
+mujoco.batch (threads in C++, the GIL released), one process with 2 threads trains as fast as
+2 processes on 2 cores (README, "Engine, fourth pass").
 """
 
 from __future__ import annotations
