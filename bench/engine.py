@@ -194,19 +194,21 @@ def round_robin_rate(robot, states: np.ndarray, shared: bool, n_control_steps: i
 
 def eval_damage_rate(robot, picks: np.ndarray) -> tuple[float, float]:
     """(trials/s, sim steps/s) of rollout_protective_episodes from the `picks` states, under
-    damping and the shipped policy, TRIALS_PER_TASK at a time (models and data made outside
-    the timer, as an eval-damage worker reuses them)."""
+    damping and the shipped policy, TRIALS_PER_TASK at a time on one base model and one reused
+    batch, as an eval-damage worker runs them (models, data and the batch made outside the timer)."""
+    from mujoco.batch import Batch
+
     n_trials = len(picks)
+    base = copy.deepcopy(robot.model)
+    batch = Batch(base, TRIALS_PER_TASK, nthread=1, persistent=True)
     seconds, trials, sim_steps = 0.0, 0, 0
     for name in ("damping", SHIPPED_POLICY):
         controllers = [make_controller(name) for _ in range(TRIALS_PER_TASK)]
         for start in range(0, n_trials, TRIALS_PER_TASK):
-            batch = []
-            for state, controller in zip(picks[start: start + TRIALS_PER_TASK], controllers):
-                model = copy.deepcopy(robot.model)
-                batch.append(ProtectiveTrial(model, restore_step(model, state), controller))
+            group = [ProtectiveTrial(base, restore_step(base, state), controller)
+                     for state, controller in zip(picks[start: start + TRIALS_PER_TASK], controllers)]
             began = time.perf_counter()
-            metrics = rollout_protective_episodes(robot, batch)
+            metrics = rollout_protective_episodes(robot, group, batch=batch)
             seconds += time.perf_counter() - began
             trials += len(metrics)
             sim_steps += sum(m.n_sim_steps for m in metrics)
@@ -321,7 +323,7 @@ def main(argv=None) -> int:
     held = held_pose_rate(robot, picks, PROTECTIVE_EPISODE_STEPS * SUBSTEPS)
     print(f"    bare mj_step of {args.trials} falling states, damping held, {PROTECTIVE_EPISODE_STEPS} steps each: "
           f"{held:,.0f} sim steps/s = {held / limit:.2f}x of (b)")
-    trials_per_s, trial_steps_per_s = eval_damage_rate(robot, picks)
+    trials_per_s, trial_steps_per_s = eval_damage_rate(build_robot(policy.contract, touch_sensors=True), picks)
     _row("    eval-damage", trial_steps_per_s, limit, f"{trials_per_s:.1f} trials/s, "
          f"{trial_steps_per_s / held:.2f}x of bare held", BEFORE["eval-damage"])
     serial_env = env_rate(picks, 1, serial=True)

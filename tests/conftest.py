@@ -32,7 +32,9 @@ def policy() -> NominalPolicy:
 
 @pytest.fixture(scope="session")
 def robot(policy) -> RobotModel:
-    return build_robot(policy.contract)
+    # With the touch sensors that the protective rollouts measure damage by (sensors change no
+    # physics: generation tests get the same numbers as the default build's).
+    return build_robot(policy.contract, touch_sensors=True)
 
 
 @pytest.fixture(scope="session")

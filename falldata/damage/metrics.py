@@ -391,6 +391,66 @@ class StepDamage:
         )
 
 
+@dataclass(frozen=True, eq=False)
+class SensorLayout:
+    """Where the damage quantities of a sim step are in MjData arrays that a batch engine records
+    (sensordata, qfrc_constraint, cfrc_int, qpos), for a robot built with touch sensors
+    (falldata.sim.robot.build_robot(touch_sensors=True)): `measure_recorded` gives
+    `measure_captured`'s numbers without the contact list.
+    - a link's ground force is minus its body's ground contact sensor (that one gives the
+      force on the ground);
+    - the self-contact force is the robot-on-robot sensor's strongest contact;
+    - a protected part touches when one of its geoms' all-contacts sensor has a net force.
+    """
+
+    layout: DamageLayout
+    ground_force_adr: np.ndarray       # [L, 3]
+    self_contact_adr: np.ndarray       # [3] the strongest robot-robot contact's force
+    part_geom_force_adr: np.ndarray    # [G, 3] the protected geoms' net contact force
+    part_of_geom: np.ndarray           # [G] their part
+    limit_torque_adr: np.ndarray       # [J] the joint-limit force sensors (|J^T f| of the limit rows)
+    timestep_s: float
+
+    @classmethod
+    def from_robot(cls, robot, layout: DamageLayout) -> "SensorLayout":
+        if robot.self_contact_adr is None:
+            raise FalldataError("damage from recorded arrays needs the robot's touch sensors: "
+                                "build it with build_robot(..., touch_sensors=True)")
+        if not np.array_equal(layout.link_body_ids, robot.body_ids):
+            raise FalldataError("damage from recorded arrays needs one link per robot body (DamageLayout.from_robot)")
+        geoms = [g for g in robot.geom_touch_adr if layout.geom_part[g] >= 0]
+        if sorted(geoms) != sorted(np.flatnonzero(layout.geom_part >= 0).tolist()):
+            raise FalldataError("every protected geom of the damage layout needs a touch sensor")
+        return cls(layout, np.asarray(robot.body_contact_adr)[:, 1:4], np.asarray(robot.self_contact_adr)[1:4],
+                   np.array([robot.geom_touch_adr[g][1:4] for g in geoms], dtype=np.int64).reshape(-1, 3),
+                   layout.geom_part[np.array(geoms, dtype=np.int64)], np.asarray(robot.limit_torque_adr),
+                   float(robot.model.opt.timestep))
+
+
+def measure_recorded(sensors: SensorLayout, sensordata: np.ndarray, qfrc_constraint: np.ndarray,
+                     cfrc_int: np.ndarray, qpos: np.ndarray) -> StepDamage:
+    """The damage quantities of n simulations' sim step from what MuJoCo left after it:
+    sensordata [n, nsensordata], qfrc_constraint [n, nv], cfrc_int [n, nbody, 6], qpos [n, nq];
+    measure_captured's numbers (tests compare them), every field with a leading [n] axis."""
+    layout, n = sensors.layout, len(sensordata)
+    ground = -sensordata[:, sensors.ground_force_adr]                                   # [n, L, 3]
+    geom_force = sensordata[:, sensors.part_geom_force_adr]                             # [n, G, 3]
+    touching = _norm3(geom_force) > CONTACT_FORCE_EPS_N
+    illegal = np.zeros((n, len(layout.part_names)), dtype=bool)
+    for g, part in enumerate(sensors.part_of_geom):
+        illegal[:, part] |= touching[:, g]
+    return StepDamage(
+        link_ground_force_n=ground,
+        ground_impulse_ns=ground_impulse_ns(ground, sensors.timestep_s),
+        self_contact_force_n=_norm3(sensordata[:, sensors.self_contact_adr]),
+        illegal_parts=illegal,
+        joint_torque_nm=qfrc_constraint[:, layout.dof_adr],
+        joint_limit_torque_nm=sensordata[:, sensors.limit_torque_adr],     # its magnitude: the peaks take |.|
+        joint_reaction_force_n=joint_reaction_forces_from_cfrc(cfrc_int, layout),
+        n_limit_violations=joint_limit_violations(qpos[:, layout.qpos_adr], layout),
+    )
+
+
 def measure_step(model: mujoco.MjModel, data: mujoco.MjData, layout: DamageLayout) -> StepDamage:
     """The damage quantities of the step mj_step just took (forces are the step's own)."""
     return measure_captured(model, [capture_step(model, data, layout)], layout).row(0)
@@ -522,7 +582,10 @@ class DamageAccumulator:
 
     def update_captured(self, model: mujoco.MjModel, steps: Sequence[CapturedStep], rows) -> StepDamage:
         """A sim step of trials `rows`, captured (`capture_step`) in the order of `rows`."""
-        step = measure_captured(model, steps, self.layout)
+        return self.update_step(measure_captured(model, steps, self.layout), rows)
+
+    def update_step(self, step: StepDamage, rows) -> StepDamage:
+        """A sim step of trials `rows`, measured (measure_captured or measure_recorded), in their order."""
         rows = np.asarray(rows)
         self._torque[rows] = np.maximum(self._torque[rows], np.abs(step.joint_torque_nm))
         self._limit_torque[rows] = np.maximum(self._limit_torque[rows], np.abs(step.joint_limit_torque_nm))

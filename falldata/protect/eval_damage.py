@@ -4,8 +4,9 @@ Each trial switches to the controller at the init state and runs the paper's pro
 episode (40 control steps at 50 Hz, PD at 200 Hz); the metrics are falldata.damage.metrics's. A
 state of an episode with dynamics mismatch keeps it: the controller's gains are multiplied
 by the state's stiffness/damping scales (falldata.protect.init_states.state_gain_scales).
-Trials run in worker processes (each builds the robot once), TRIALS_PER_TASK at a time in
-lockstep on one model with each trial's own edited fields (falldata.protect.rollout); results are the paper's
+Trials run in worker processes (each builds the robot, with its touch sensors, and one
+mujoco.batch of TRIALS_PER_TASK simulations once), TRIALS_PER_TASK at a time in lockstep, each
+with its own edited fields (falldata.protect.rollout); results are the paper's
 table, one row per controller, as Markdown and JSON, every trial in `trials.parquet` (with the
 joint where its tau peaked and the link where its f_contact did), and,
 with two or more controllers, each one's paired difference to the first (same states,
@@ -22,6 +23,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import mujoco
+from mujoco.batch import Batch
 import numpy as np
 import pyarrow as pa
 
@@ -49,11 +51,13 @@ _WORKER: dict = {}
 
 def _init_worker(policy_name: str, robot_xml: str | None) -> None:
     policy = NominalPolicy(policy_name)
-    robot = build_robot(policy.contract, robot_xml)
+    robot = build_robot(policy.contract, robot_xml, touch_sensors=True)     # the damage metrics read them
     # `base`: the one model a task's trials step on (rollout_protective_episodes); `scratch`:
     # where each trial's factor edits are built; one MjData per slot.
-    _WORKER.update(policy=policy, robot=robot, base=copy.deepcopy(robot.model), scratch=copy.deepcopy(robot.model),
-                   layout=DamageLayout.from_robot(robot), datas=[], controllers={})
+    base = copy.deepcopy(robot.model)
+    _WORKER.update(policy=policy, robot=robot, base=base, scratch=copy.deepcopy(robot.model),
+                   layout=DamageLayout.from_robot(robot), datas=[], controllers={},
+                   batch=Batch(base, TRIALS_PER_TASK, nthread=1, persistent=True))
 
 
 def _data(k: int) -> mujoco.MjData:
@@ -88,7 +92,7 @@ def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
         nominal_input = row["nominal_policy_input"][None] if row["has_nominal_input"] else None
         trials.append(ProtectiveTrial(base, data, _controller(controller_name, k, nominal_input), row["gain_scale"],
                                       fields))
-    metrics = rollout_protective_episodes(robot, trials)
+    metrics = rollout_protective_episodes(robot, trials, batch=_WORKER["batch"])
     layout = _WORKER["layout"]
     return [{**{key: v for key, v in asdict(m).items() if np.isscalar(v)},
              "tau_joint": robot.joint_names[int(np.argmax(m.joint_torque_peak_nm))],
@@ -106,7 +110,7 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
     policy_name = init.manifest["source"].get("policy", "ppo")
     policy = NominalPolicy(policy_name)
     xml = robot_xml or (init.manifest["robot"]["xml"] if Path(init.manifest["robot"]["xml"]).is_file() else None)
-    robot = build_robot(policy.contract, xml)
+    robot = build_robot(policy.contract, xml, touch_sensors=True)
     if robot.model_sha256 != init.manifest["robot"]["sha256"]:
         raise FalldataError(f"init-state set {init_dir} was made with another robot model (sha256 differs)")
     states = init.states()

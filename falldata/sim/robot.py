@@ -94,6 +94,8 @@ class RobotModel:
     #: protected geom, {geom id: [4]}; the protective env reads its per-part forces from them.
     body_touch_adr: np.ndarray | None = None
     geom_touch_adr: dict[int, np.ndarray] = field(default_factory=dict)
+    #: With `touch_sensors`: found + force of the strongest contact between two robot links, [4].
+    self_contact_adr: np.ndarray | None = None
 
     @property
     def n_joints(self) -> int:
@@ -210,6 +212,12 @@ def _add_touch_sensors(spec: mujoco.MjSpec, body_names, protected_geoms) -> None
     for geoms in protected_geoms.values():
         for geom in geoms:
             add(f"touchg_{geom}", mujoco.mjtObj.mjOBJ_GEOM, geom)
+    # The largest single contact between two parts of the robot (the root body's subtree on both
+    # sides: links that MuJoCo lets collide, i.e. not the same or parent/child links).
+    root = ROOT_BODY
+    spec.add_sensor(name="self_contact_max", type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=mujoco.mjtObj.mjOBJ_XBODY,
+                    objname=root, reftype=mujoco.mjtObj.mjOBJ_XBODY, refname=root,
+                    intprm=[_contact_dataspec("found force"), 2, 1])     # reduce = max force, 1 slot
 
 
 def _add_sensors(spec: mujoco.MjSpec, body_names, protected_geoms, joint_names) -> None:
@@ -340,4 +348,5 @@ def _compile_robot(policy: PolicyContract, xml_path: Path, touch_sensors: bool =
         body_touch_adr=np.stack([sensor_adr(f"touch_{n}", 4) for n in robot_bodies]) if touch_sensors else None,
         geom_touch_adr={mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g): sensor_adr(f"touchg_{g}", 4)
                         for geoms in protected.values() for g in geoms} if touch_sensors else {},
+        self_contact_adr=sensor_adr("self_contact_max", 4) if touch_sensors else None,
     )

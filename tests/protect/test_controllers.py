@@ -35,7 +35,7 @@ def g1_policy() -> NominalPolicy:
 
 @pytest.fixture(scope="module")
 def g1(g1_policy):
-    return build_robot(g1_policy.contract)
+    return build_robot(g1_policy.contract, touch_sensors=True)
 
 
 def _env(robot, height_m: float = 0.78, gravity: bool = True):
@@ -400,6 +400,23 @@ def test_a_diverging_protective_episode_is_flagged_not_averaged(g1):
     assert metrics.diverged
     model2, data2 = _env(g1, height_m=2.0, gravity=False)
     assert not rollout_protective_episode(g1, model2, data2, DampingController(), n_steps=5).diverged
+    # A batch reused across calls (as eval-damage's workers do) starts each call afresh.
+    from mujoco.batch import Batch
+
+    from falldata.protect.rollout import ProtectiveTrial, rollout_protective_episodes
+
+    model, data = _env(g1, height_m=2.0, gravity=False)
+    model.jnt_actfrcrange[:] = 0.0
+    model.jnt_actfrclimited[:] = 0
+    batch = Batch(model, 2, nthread=1, persistent=True)
+    start = np.zeros(mujoco.mj_stateSize(model, PHYSICS_STATE_SPEC))
+    mujoco.mj_getState(model, data, start, PHYSICS_STATE_SPEC)
+    blown = rollout_protective_episodes(g1, [ProtectiveTrial(model, data, Absurd())], n_steps=5, batch=batch)
+    assert blown[0].diverged
+    calm = mujoco.MjData(model)
+    mujoco.mj_setState(model, calm, start, PHYSICS_STATE_SPEC)
+    assert not rollout_protective_episodes(g1, [ProtectiveTrial(model, calm, DampingController())], n_steps=5,
+                                           batch=batch)[0].diverged
 
 
 def test_trials_in_lockstep_equal_trials_run_alone(g1, g1_policy, falling_states):
@@ -423,6 +440,71 @@ def test_trials_in_lockstep_equal_trials_run_alone(g1, g1_policy, falling_states
     for a, b in zip(alone, together):
         for name, value in vars(a).items():
             assert (value == getattr(b, name)) if isinstance(value, dict) else np.array_equal(value, getattr(b, name)), name
+
+
+def test_batch_trials_and_serial_trials_get_the_same_numbers(g1, g1_policy, falling_states):
+    """rollout_protective_episodes steps its trials on mujoco.batch, except those whose
+    heightfield differs from the first trial's (serial mj_step). The same trials, each with a
+    heightfield of its own under the (parked, non-colliding) trip terrain geom, so all but the
+    first on the serial engine: every metric and the final state are the same, to the bit."""
+    from falldata.protect.rollout import ProtectiveTrial, rollout_protective_episodes
+    from falldata.sim.restore import PHYSICS_STATE_SPEC
+
+    def trials(own_heightfield: bool):
+        out = []
+        for k, (_, state, history) in enumerate(falling_states):
+            name = BASELINES[k % len(BASELINES)]
+            options = {"observation_history": history} if name == "nominal" else {}
+            model, data = _restore(g1, state)
+            if own_heightfield:             # each its own: all but the first differ from the batch's
+                assert model.geom_contype[g1.hfield_geom_id] == 0 == model.geom_conaffinity[g1.hfield_geom_id]
+                model.hfield_data[:] = 0.1 * (k + 1)
+            out.append(ProtectiveTrial(model, data, make_baseline(name, g1_policy, **options),
+                                       GainScale(0.8, 1.3) if k == 0 else GainScale()))
+        return out
+
+    batched, serial = trials(False), trials(True)
+    a, b = rollout_protective_episodes(g1, batched), rollout_protective_episodes(g1, serial)
+    assert max(m.max_contact_force_n for m in a) > 500.0                  # the falls hit the ground
+    for x, y in zip(a, b):
+        for name, value in vars(x).items():
+            assert (value == getattr(y, name)) if isinstance(value, dict) else np.array_equal(value, getattr(y, name)), name
+    for t, u in zip(batched, serial):
+        size = mujoco.mj_stateSize(t.model, PHYSICS_STATE_SPEC)
+        s1, s2 = np.zeros(size), np.zeros(size)
+        mujoco.mj_getState(t.model, t.data, s1, PHYSICS_STATE_SPEC)
+        mujoco.mj_getState(u.model, u.data, s2, PHYSICS_STATE_SPEC)
+        np.testing.assert_array_equal(s1, s2)
+
+
+def test_damage_from_recorded_arrays_is_the_contact_lists(g1, falling_states):
+    """measure_recorded (touch sensors, qfrc_constraint, cfrc_int, qpos) gives measure_captured's
+    (contact list) numbers on falling G1 steps: ground forces, impulses, reactions, torques and
+    limit torques exactly, the largest self-contact to rounding, the same illegal parts."""
+    from falldata.damage.metrics import SensorLayout, capture_step, measure_captured, measure_recorded
+
+    layout = DamageLayout.from_robot(g1)
+    sensors = SensorLayout.from_robot(g1, layout)
+    seen = {"ground": 0.0, "self": 0.0, "illegal": 0, "limit": 0.0}
+    for _, state, _ in falling_states:
+        model, data = _restore(g1, state)
+        data.ctrl[:] = data.qpos[g1.qpos_adr]                              # the joints held where they are
+        for _ in range(120):
+            mujoco.mj_step(model, data)
+            listed = measure_captured(model, [capture_step(model, data, layout)], layout)
+            recorded = measure_recorded(sensors, data.sensordata[None], data.qfrc_constraint[None],
+                                        data.cfrc_int[None], data.qpos[None])
+            for name in ("link_ground_force_n", "ground_impulse_ns", "joint_torque_nm", "joint_reaction_force_n",
+                         "illegal_parts", "n_limit_violations"):
+                np.testing.assert_array_equal(getattr(recorded, name), getattr(listed, name), name)
+            np.testing.assert_array_equal(np.abs(recorded.joint_limit_torque_nm), np.abs(listed.joint_limit_torque_nm))
+            np.testing.assert_allclose(recorded.self_contact_force_n, listed.self_contact_force_n, rtol=1e-12)
+            seen["ground"] = max(seen["ground"], float(np.abs(listed.link_ground_force_n).max()))
+            seen["self"] = max(seen["self"], float(listed.self_contact_force_n[0]))
+            seen["illegal"] += int(listed.illegal_parts.sum())
+            seen["limit"] = max(seen["limit"], float(np.abs(listed.joint_limit_torque_nm).max()))
+    assert seen["ground"] > 500.0 and seen["limit"] > 0.0, seen              # impacts and joint stops were covered
+    assert seen["self"] > 100.0 and seen["illegal"] > 0, seen                # self-contacts, head or hands down
 
 
 @pytest.mark.unit
