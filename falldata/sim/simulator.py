@@ -20,10 +20,10 @@ vectorised over envs and substeps. The per-env methods (`SimEnv.observe`,
 `SimEnv.act_and_step`) run the same batch code on a batch of one, so both paths perform the
 same floating-point operations in the same order (the batched reductions reproduce
 np.linalg.norm's summation order; frames are bit-identical to a per-env loop).
-Every env keeps its own model copy (factors edit it), but MuJoCo steps all of them on one
-model shared by the batch, holding the env's own values of MUTABLE_MODEL_FIELDS while it
-steps (falldata.sim.shared_model): the same numbers, with one model's memory in the CPU
-caches instead of one per env.
+The envs keep no model copy of their own (80 MB each): an env's values of MUTABLE_MODEL_FIELDS
+(its episode's factor edits) live in the batch's shared model (falldata.sim.shared_model),
+which holds them while the env steps, or while its factors edit them; the same numbers as a
+copy per env, with one model's memory in the CPU caches.
 """
 
 from __future__ import annotations
@@ -168,21 +168,29 @@ class _Batch:
 
 
 class SimEnv:
-    """One batch slot: its own model copy, data, and the episode it is running.
+    """One batch slot: its data, its model fields (in the batch's shared model), and the episode
+    it is running.
 
     Created alone (no `batch`), an env owns a batch of one slot.
     """
 
     def __init__(self, robot: RobotModel, config: GenerateConfig, features, max_steps: int,
                  batch: _Batch | None = None, slot: int = 0, model: mujoco.MjModel | None = None):
-        """`model`: the MjModel this env edits and forwards on (default: a copy of its own; the
-        Warp simulator passes one host model shared by all its envs, see falldata.sim.warp_simulator)."""
+        """`model`: the MjModel this env edits and forwards on (the Warp simulator passes one host
+        model shared by all its envs, see falldata.sim.warp_simulator). By default an env of a
+        batch with a shared model keeps no model of its own: its edited fields live in the
+        batch's SharedModel (`_shared`), whose model it loads them into to edit or step (no 80 MB
+        copy per env); an env alone gets a copy."""
         if batch is None:
             batch, slot = _Batch(robot, features, max_steps, 1), 0
         self.robot = robot
         self.config = config
         self.batch, self.slot = batch, slot
-        self._model = copy.deepcopy(robot.model) if model is None else model
+        self._shared = batch.shared if model is None else None
+        if self._shared is not None:
+            self._model = self._shared.model
+        else:
+            self._model = copy.deepcopy(robot.model) if model is None else model
         self._model_exposed = False                # `model` was handed out: reload its fields every step
         self._fields_stale = True                  # the shared model's values for this slot lag `_model`
         self._model_replaced = False               # `model` was set from outside: step on it directly
@@ -211,21 +219,33 @@ class SimEnv:
     @property
     def model(self) -> mujoco.MjModel:
         """This env's own model copy (factors edit it). Once read from outside, the env always
-        steps on it, so that edits made through it take effect. (Factors reach it as `ctx.model`;
+        steps on it, so that edits made through it take effect; an env whose fields lived in the
+        batch's shared model gets its copy now. (Factors reach it as `ctx.model`;
         what they change in `on_onset` is seen by comparing MUTABLE_MODEL_FIELDS with the pristine
         values, so factors must change nothing else: those fields are all that `start` restores.)"""
+        if self._shared is not None:
+            self._model = copy.deepcopy(self._shared.use(self.slot))
+            self._shared = None
+            self._model_replaced = True                 # steps on the copy from now on
+            if getattr(self, "ctx", None) is not None:
+                self.ctx.model = self._model
         self._model_exposed = True
         return self._model
 
     @property
     def own_model(self) -> mujoco.MjModel:
-        """This env's model, to read without exposing it (an edit must go through edit_model)."""
-        return self._model
+        """This env's model, to read without exposing it (an edit must go through edit_model):
+        with its fields in the shared model, that model holding them now."""
+        return self._shared.use(self.slot) if self._shared is not None else self._model
 
-    def edit_model(self, names: Sequence[str]) -> mujoco.MjModel:
+    def edit_model(self, names: Sequence[str]):
         """This env's model, for an edit of `names` (of MUTABLE_MODEL_FIELDS) made now, before the
         next step, which then reloads just those into the shared model (an edit through `model`
-        makes every later step reload every field, as the reference may be kept and edited later)."""
+        makes every later step reload every field, as the reference may be kept and edited later).
+        With its fields in the shared model: writable views of its values of `names`, as model
+        attributes (falldata.sim.shared_model.SharedModel.view)."""
+        if self._shared is not None:
+            return self._shared.view(self.slot, names)
         self._edited_fields.update(names)
         return self._model
 
@@ -237,6 +257,8 @@ class SimEnv:
 
     def _stepping_model(self) -> mujoco.MjModel:
         """The model MuJoCo steps this env on: the batch's shared one with this env's fields."""
+        if self._shared is not None:
+            return self._shared.use(self.slot)
         shared = self.batch.shared
         if shared is None or self._model_replaced:
             return self._model
@@ -251,9 +273,13 @@ class SimEnv:
 
     # -- episode lifecycle -------------------------------------------------------------
     def start(self, spec: EpisodeSpec, default_joint_pos: np.ndarray) -> None:
-        model = self._model
-        for name, value in self.pristine.items():
-            getattr(model, name)[:] = value
+        if self._shared is not None:
+            self._shared.load_values(self.slot, self.pristine)
+            model = self._shared.use(self.slot)
+        else:
+            model = self._model
+            for name, value in self.pristine.items():
+                getattr(model, name)[:] = value
         # Factors change only MUTABLE_MODEL_FIELDS (restored above): the batch's shared model
         # holding this copy's values of them steps exactly as the copy would.
         self._fields_stale = True
@@ -309,6 +335,18 @@ class SimEnv:
         Onsets wait while a contact's confirmation window is open and never come after a
         fall (they would perturb a robot on the ground); ends always happen on time.
         """
+        if self._shared is not None:
+            # The factors edit the shared model holding this env's fields; what they changed is
+            # kept as this env's values.
+            model = self._shared.use(self.slot)
+            self._apply_onsets()
+            if self._fields_stale:
+                self._shared.load_from(self.slot, model)
+                self._fields_stale = False
+            return
+        self._apply_onsets()
+
+    def _apply_onsets(self) -> None:
         t, changed = self.time_s, False
         for end_s, factor, draw in list(self._ending):
             if t >= end_s - 1e-9:

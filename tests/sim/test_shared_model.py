@@ -74,10 +74,11 @@ def test_edits_through_a_view_reach_the_next_step():
     assert no_copy.model is base and shared.model is not base
 
 
-def test_simulator_steps_every_env_on_a_model_equal_to_its_own_copy(monkeypatch):
-    """The simulator steps all envs on the batch's shared model: at every step it must hold the
-    env's own copy's values in every model field (trip geometry, dynamics mismatch, a slip
-    window's friction and its end), or the data would differ from stepping the copy."""
+def test_envs_without_a_model_copy_give_the_copies_data():
+    """A batch's envs keep no model of their own: their edited fields live in the batch's shared
+    model (trip geometry and heightfields, dynamics mismatch, a slip window's friction and its
+    end). The same episodes on envs that each hold a model copy (what reading `env.model` gives
+    an env) must give the same frames and outcomes, to the bit."""
     from falldata.contracts.walking import NominalPolicy
     from falldata.sim import simulator as S
     from falldata.sim.config import GenerateConfig
@@ -89,7 +90,7 @@ def test_simulator_steps_every_env_on_a_model_equal_to_its_own_copy(monkeypatch)
     robot = build_robot(policy.contract)
     config = GenerateConfig(seed=7)
     table = load_table()
-    wanted = {"foot_trip": 2, "dynamics_mismatch": 2, "foot_slip": 2}
+    wanted = {"foot_trip": 3, "dynamics_mismatch": 2, "foot_slip": 2}
     specs = []
     for i in range(400):
         spec = sample_episode(config, table, policy.contract.command_ranges, i)
@@ -104,19 +105,16 @@ def test_simulator_steps_every_env_on_a_model_equal_to_its_own_copy(monkeypatch)
     # Episode 74 of this config: its slip window ends while a contact's confirmation window is
     # open (the path on which a missed reload once left the shared model with the low friction).
     specs.append(sample_episode(config, table, policy.contract.command_ranges, 74))
-    fields = [n for n in dir(robot.model) if not n.startswith("_") and isinstance(getattr(robot.model, n), np.ndarray)]
-    stepping = S.SimEnv._stepping_model
-    mismatches, checked = [], [0]
-
-    def checking(env):
-        model = stepping(env)
-        checked[0] += 1
-        mismatches.extend((env.spec.episode_index, n) for n in fields
-                          if not np.array_equal(getattr(model, n), getattr(env._model, n)))
-        return model
-
-    monkeypatch.setattr(S.SimEnv, "_stepping_model", checking)
-    results = S.FallSimulator(robot, policy, config, 3).run(specs)
-    assert checked[0] > 500 and not mismatches, mismatches[:5]
-    slips = [r for r in results if "foot_slip" in r.realized]
-    assert slips                                              # a slip window opened (and its end was checked)
+    shared = S.FallSimulator(robot, policy, config, 3)
+    copies = S.FallSimulator(robot, policy, config, 3)
+    for env in copies.envs:
+        env.model                                               # each env takes a model copy
+    assert all(env._shared is not None for env in shared.envs) and all(env._shared is None for env in copies.envs)
+    a, b = shared.run(specs), copies.run(specs)
+    for x, y in zip(a, b):
+        assert (x.outcome, x.length, x.impact_sim_step, x.impact_geom) == (y.outcome, y.length, y.impact_sim_step, y.impact_geom)
+        for name in x.frames:
+            np.testing.assert_array_equal(x.frames[name], y.frames[name], err_msg=name)
+    assert any("foot_slip" in r.realized for r in a)           # a slip window opened (and ended)
+    kinds = {d.params.get("kind") for spec in specs for d in spec.factors if d.name == "foot_trip"}
+    assert kinds == {"obstacles", "heightfield"}                # both trip geometries were in force
