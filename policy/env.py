@@ -47,6 +47,7 @@ from falldata.damage.metrics import DamageLayout
 from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S
+from falldata.sim.batch import batch_fields, load_simulation
 from falldata.sim.restore import apply_model_edits
 from falldata.sim.robot import ROOT_BODY, SUBSTEPS, RobotModel
 from falldata.sim.shared_model import SharedModel
@@ -64,11 +65,9 @@ from policy.vulnerability import PartTouch, contact_parts
 #: Model fields that factor edits (the simulator's list) or domain randomisation write; restored at every reset.
 MODEL_FIELDS = MUTABLE_MODEL_FIELDS + RANDOMIZED_MODEL_FIELDS
 #: The ones a mujoco.batch simulation can hold per env (not the heightfield: asset data, shared).
-BATCH_FIELDS = tuple(f for f in MODEL_FIELDS if f != "hfield_data")
+BATCH_FIELDS = batch_fields(MODEL_FIELDS)
 #: What the batch records after every substep, for the impact terms.
 RECORDED = ("sensordata", "qfrc_constraint", "cfrc_int")
-#: The state a batch simulation continues from (mj_step's whole input).
-BATCH_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 N_IMPACT = len(IMPACT_TERMS)
 ARM_JOINT_WORDS = ("shoulder", "elbow", "wrist")         # the 14 arm joints' names contain one of these
 
@@ -190,10 +189,7 @@ class FallEnv:
         mujoco.mj_forward(model, data)
         self.on_batch[k] = np.array_equal(model.hfield_data, self._pristine["hfield_data"])
         if self.on_batch[k]:
-            for f, values in self._batch_fields.items():
-                values[k] = getattr(model, f)
-            self._batch.reset([k], stage=mujoco.mjtStage.mjSTAGE_NONE)      # fresh warnings, as mj_resetData
-            mujoco.mj_getState(model, data, self._batch.state[k], BATCH_STATE)
+            load_simulation(self._batch, k, self._batch_fields, {f: getattr(model, f) for f in BATCH_FIELDS}, model, data)
         return data
 
     def _current_q(self) -> np.ndarray:

@@ -27,6 +27,7 @@ from falldata.damage.metrics import DamageAccumulator, DamageLayout, DamageMetri
 from falldata.errors import FalldataError
 from falldata.protect.controllers import ProtectiveController, step_commands
 from falldata.sim.pd import NO_GAIN_SCALE, GainScale, actuator_ids, apply_pd_command
+from falldata.sim.batch import BATCH_STATE, batch_fields, load_simulation
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from falldata.sim.robot import SUBSTEPS, RobotModel
 from falldata.sim.shared_model import SharedModel
@@ -58,9 +59,7 @@ def _finite(data: mujoco.MjData) -> bool:
 TRIAL_MODEL_FIELDS = MUTABLE_MODEL_FIELDS
 _PD_FIELDS = ("actuator_gainprm", "actuator_biasprm")
 #: The ones a batch simulation holds per trial (not the heightfield: asset data the batch shares).
-BATCH_FIELDS = tuple(f for f in TRIAL_MODEL_FIELDS if f != "hfield_data")
-#: The state a batch simulation continues from (mj_step's whole input).
-BATCH_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+BATCH_FIELDS = batch_fields(TRIAL_MODEL_FIELDS)
 
 
 def _same_structure(a: mujoco.MjModel, b: mujoco.MjModel) -> bool:
@@ -123,7 +122,6 @@ def rollout_protective_episodes(
         batch = Batch(base, n, nthread=max(1, nthread), persistent=True)
     elif batch.nsim < n:
         raise FalldataError(f"the batch holds {batch.nsim} simulations, {n} trials were given")
-    batch.reset(list(range(n)), stage=mujoco.mjtStage.mjSTAGE_NONE)       # fresh data, warnings at 0
     expanded = {f: batch.expand(f) for f in BATCH_FIELDS}
     batch_ctrl, batch_qpos, batch_qvel = batch.bind("ctrl"), batch.bind("qpos"), batch.bind("qvel")
     saved = {f: getattr(base, f).copy() for f in TRIAL_MODEL_FIELDS}
@@ -142,10 +140,8 @@ def rollout_protective_episodes(
     try:
         for t in trials:
             t.controller.reset(t.model, t.data, robot)
-        for k in np.flatnonzero(on_batch):
-            for f, values in expanded.items():
-                values[k] = shared.values[f][k]
-            mujoco.mj_getState(base, datas[k], batch.state[k], BATCH_STATE)
+        for k in np.flatnonzero(on_batch):                 # fresh data (warnings at 0) from the trial's state
+            load_simulation(batch, int(k), expanded, {f: shared.values[f][k] for f in BATCH_FIELDS}, base, datas[k])
         for _ in range(n_steps):
             commands = step_commands([trials[k].controller for k in running], [trials[k].model for k in running],
                                      [datas[k] for k in running], robot)
