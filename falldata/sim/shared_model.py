@@ -36,6 +36,7 @@ class SharedModel:
         # own); use() writes only the fields edited for the loaded simulation or the next one.
         self._edited: list[set[str]] = [set() for _ in range(n_sims)]
         self._loaded: int | None = None          # whose values the model holds now (None: unknown)
+        self._version = [0] * n_sims             # bumped whenever simulation k's values may change
 
     @property
     def n_sims(self) -> int:
@@ -57,8 +58,17 @@ class SharedModel:
         per-simulation fields, or of `names` alone (the others were not edited)."""
         self.load_values(k, {name: getattr(model, name) for name in (self.fields if names is None else names)})
 
+    def version(self, k: int) -> int:
+        """A number that changes whenever simulation k's values may have changed (load or view)."""
+        return self._version[k]
+
+    def edited(self, k: int) -> set[str]:
+        """The fields whose simulation-k values differ from the model's own (or may, after a view)."""
+        return self._edited[k]
+
     def load_values(self, k: int, fields: Mapping[str, np.ndarray]) -> None:
         """Simulation k's values of the named per-simulation fields become `fields` ({name: value})."""
+        self._version[k] += 1
         for name, value in fields.items():
             values = self.values[name]
             values[k] = value
@@ -75,4 +85,5 @@ class SharedModel:
         if self._loaded == k:
             self._loaded = None                   # the caller edits k's values: reload before stepping
         self._edited[k].update(names)
+        self._version[k] += 1
         return SimpleNamespace(**{name: self.values[name][k] for name in names})

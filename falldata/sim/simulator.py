@@ -1,18 +1,17 @@
 """The simulator loop: the nominal policy walking the G1 under failure factors.
 
 `FallSimulator.run` steps a batch of envs in lockstep so that one ONNX call per 50 Hz
-control step serves all of them; each env has its own MjModel copy (factors edit it).
-Per control step and env:
+control step serves all of them. Per control step and env:
   1. factors whose onset has come are applied (velocity kicks, geometry, dynamics);
   2. proprioception is read, corrupted by active factors, and turned into the policy input;
   3. the batched policy acts; the PD target enters a latency queue (system delay);
-  4. 4 physics substeps of 5 ms; after each, the sensors (contact, torque) and cfrc_int are
-     kept so that the step records per-substep peaks, and impact is checked at sim-step
-     resolution;
+  4. 4 physics substeps of 5 ms, all envs' in one `mujoco.batch` rollout (BatchPhysics); after
+     each, the sensors (contact, torque) and cfrc_int are kept so that the step records
+     per-substep peaks, and impact is checked at sim-step resolution;
   5. the step's frame is written into the env's buffers.
 
-Speed. MuJoCo's step is the one per-env cost that cannot be shared, so the rest runs once
-per control step over all running envs (`_observe_batch`, `_act_and_step_batch`,
+Speed. MuJoCo's step is the one per-env cost that cannot be shared: MuJoCo's batch runs
+all envs' substeps in one call, and the rest runs once per control step over all running envs (`_observe_batch`, `_act_and_step_batch`,
 `_record_peaks_batch`): the envs' frame buffers, substep sensor/cfrc buffers, commands,
 factor flags and last actions are rows of arrays owned by the batch (`_Batch`), so a
 column is written for all envs by one indexed assignment, and per-substep peaks are
@@ -43,6 +42,7 @@ from falldata.sim.factors import FACTOR_NAMES, EnvContext, FailureFactor, Propri
 from falldata.sim.falls import FallConfirmer, pelvis_tilt_rad
 from falldata.sim.columns import PHYSICS_STATE_SPEC, Feature, step_buffers
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy, build_observation
+from falldata.sim.batch import BATCH_STATE, batch_fields
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from falldata.sim.robot import SIM_DT_S, SUBSTEPS, RobotModel
 from falldata.sim.shared_model import SharedModel
@@ -406,15 +406,22 @@ class SimEnv:
         while pending and pending[0][0] <= sim_step:
             ctrl[:] = pending.popleft()[1]
 
-    def substep_controls(self, target: np.ndarray, out: np.ndarray) -> None:
+    def substep_controls(self, target: np.ndarray, out: np.ndarray, writes: np.ndarray | None = None) -> None:
         """Queue `target` behind the active latency and write the ctrl of each of this control
         step's SUBSTEPS sim steps into `out` [SUBSTEPS, nu], as `_queue_and_step` applies them
-        (for engines that take all substeps' controls at once)."""
+        (for engines that take all substeps' controls at once); `writes` [SUBSTEPS] (optional)
+        says before which substeps _queue_and_step writes ctrl (a reset in between keeps zeros)."""
+        direct = not (self._delaying or self.pending)
         self._enqueue(target)
         for s in range(SUBSTEPS):
+            wrote = direct and s == 0
             if self.pending:
+                queued = len(self.pending)
                 self._pop_due(self.sim_step + s)
+                wrote = wrote or len(self.pending) < queued
             out[s] = self._ctrl
+            if writes is not None:
+                writes[s] = wrote
 
     def _queue_and_step(self, target: np.ndarray) -> None:
         """Queue `target` behind the active latency, then run the substeps, keeping sensors."""
@@ -436,6 +443,35 @@ class SimEnv:
                 watch = False
             sim_step += 1
         self.sim_step = sim_step
+
+    def replay_substeps(self, state: np.ndarray, controls: np.ndarray, writes: np.ndarray) -> None:
+        """This control step's substeps on serial mj_step from `state` (BATCH_STATE, taken before
+        it) with `controls` [SUBSTEPS, nu] and `writes` (substep_controls'): what _queue_and_step
+        does, for a step the batch engine cannot finish alone (a first contact's geom, a warning)."""
+        d, m = self.data, self._stepping_model()
+        mujoco.mj_setState(m, d, state, BATCH_STATE)
+        sensordata, cfrc_int, found = self._sensordata, self._cfrc_int, self.nonfoot_found_adr
+        sim_step, watch = self.sim_step - SUBSTEPS, self._watch_contact
+        for s, ((sensor_row, cfrc_row), ctrl) in enumerate(zip(self._substep_rows, controls)):
+            if s == 0 or writes[s]:         # as _queue_and_step: ctrl is written when the queue gives it
+                d.ctrl[:] = ctrl
+            mujoco.mj_step(m, d)
+            sensor_row[:] = sensordata
+            cfrc_row[:] = cfrc_int
+            if watch and np.count_nonzero(sensordata[found]):
+                self.sim_step = sim_step
+                self._open_contact()
+                watch = False
+            sim_step += 1
+        self.sim_step = sim_step
+
+    def event_due_next_step(self) -> bool:
+        """Whether the next control step's apply_onsets will read this env's data: a timed factor
+        ends, or an onset is due while no contact window is open."""
+        t = (self.step + 1) * CONTROL_DT_S + 1e-9
+        if any(t >= end_s for end_s, _, _ in self._ending):
+            return True
+        return self._watch_contact and any(t >= draw.onset_s for _, draw in self._awaiting)
 
     def _open_contact(self, sensordata: np.ndarray | None = None, contact_pairs=None) -> None:
         """Open a confirmation window for the first non-foot body (and geom) touching the world now
@@ -641,6 +677,84 @@ def _record_peaks_batch(batch: _Batch, sel, rows) -> None:
     B["peak.ground_impulse_ns"][rows] = (total.max(axis=1) * SIM_DT_S)[:, None]
 
 
+class BatchPhysics:
+    """The substeps of a FallSimulator's envs on MuJoCo's batch (`mujoco.batch.Batch`), one
+    `rollout` per control step for all of them, with the numbers of serial mj_step.
+
+    Each env is a persistent simulation holding its SharedModel values of the batch's fields
+    (synced when they change), continuing from the env's MjData state; after the call the
+    env's MjData mirrors its simulation (state and last sensordata; the whole MjData, derived
+    fields too, when a factor event will read it next step). An env whose heightfield is its
+    own (a foot trip's patch) steps on serial mj_step, and so does, again from the step's start,
+    an env whose step opened a contact window (the contact's geom is read from MjData's contact
+    list, which a batch does not record) or raised MuJoCo's bad-qacc warning (the batch stops a
+    simulation there, where mj_step resets it and steps on).
+    """
+
+    def __init__(self, robot: RobotModel, batch: _Batch, n_envs: int):
+        from mujoco.batch import Batch
+
+        self.batch, self.shared = batch, batch.shared
+        self.engine = Batch(robot.model, n_envs, nthread=1, persistent=True)
+        self.expanded = {f: self.engine.expand(f) for f in batch_fields(MUTABLE_MODEL_FIELDS)}
+        self.ctrl = np.zeros((n_envs, SUBSTEPS, robot.model.nu))
+        self.writes = np.zeros((n_envs, SUBSTEPS), dtype=bool)
+        # Simulations the batch stopped (a warning): reset before they step again.
+        self.stopped: set[int] = set()
+        self.synced: list[int | None] = [None] * n_envs        # SharedModel version each simulation holds
+        self.record = ("sensordata", "cfrc_int")
+        self.out = {"sensordata": batch.sensor, "cfrc_int": batch.cfrc}
+
+    def step(self, envs: Sequence["SimEnv"], targets: np.ndarray) -> None:
+        shared, engine = self.shared, self.engine
+        on, serial = [], []
+        for env, target in zip(envs, targets):
+            if env._shared is None or "hfield_data" in shared.edited(env.slot):
+                serial.append((env, target))
+                continue
+            k = env.slot
+            if self.synced[k] != shared.version(k):
+                for name, values in self.expanded.items():
+                    values[k] = shared.values[name][k]
+                self.synced[k] = shared.version(k)
+            env.substep_controls(target, self.ctrl[k], self.writes[k])
+            if k in self.stopped:
+                engine.reset([k], stage=mujoco.mjtStage.mjSTAGE_NONE)
+                self.stopped.discard(k)
+            mujoco.mj_getState(env._model, env.data, engine.state[k], BATCH_STATE)
+            on.append(env)
+        if serial:
+            step_physics_serial([e for e, _ in serial], np.array([t for _, t in serial]))
+        if not on:
+            return
+        slots = np.array([env.slot for env in on])
+        before = engine.state[slots].copy()
+        warnings_before = engine.warning[slots, :, 1].copy()   # [n, mjNWARNING] counts
+        if len(on) == len(self.synced):                         # every slot, in slot order
+            engine.rollout(SUBSTEPS, control=self.ctrl, control_spec=int(mujoco.mjtState.mjSTATE_CTRL),
+                           record=self.record, out=self.out)
+        else:
+            out = engine.rollout(SUBSTEPS, control=self.ctrl[slots], control_spec=int(mujoco.mjtState.mjSTATE_CTRL),
+                                 record=self.record, ids=slots)
+            self.batch.sensor[slots], self.batch.cfrc[slots] = out["sensordata"], out["cfrc_int"]
+        Q, V, C, sensor = self.batch.qpos, self.batch.qvel, self.batch.ctrl, self.batch.sensor
+        warned = (engine.warning[slots, :, 1] != warnings_before).any(axis=1).tolist()
+        for row, env in enumerate(on):
+            k, data = env.slot, env.data
+            env.sim_step += SUBSTEPS
+            opened = env._watch_contact and np.count_nonzero(sensor[k][:, env.nonfoot_found_adr])
+            if warned[row]:
+                self.stopped.add(k)
+            if opened or warned[row]:
+                env.replay_substeps(before[row], self.ctrl[k], self.writes[k])
+            elif env.event_due_next_step():
+                engine.get_data(k, data)                        # derived fields too, for the factors
+            else:
+                mujoco.mj_setState(env._model, data, engine.state[k], BATCH_STATE)
+                data.sensordata[:] = sensor[k, -1]
+            Q[k], V[k], C[k] = env._qpos, env._qvel, env._ctrl
+
+
 class ActionHook(Protocol):
     """Takes over envs' actions from the nominal policy, e.g. a protective controller after a
     fall is predicted (falldata.protect.closed_loop). Per control step of the running envs,
@@ -674,6 +788,7 @@ class FallSimulator:
         self.max_steps = max_episode_steps(config, CONTROL_DT_S)
         self.batch = _Batch(robot, features, self.max_steps, n_envs, shared=self.shares_model)
         self.envs = [self.make_env(features, slot) for slot in range(n_envs)]
+        self._physics = BatchPhysics(robot, self.batch, n_envs) if self.batch.shared is not None else None
         self.phase = GaitPhase(n_envs)
         self.obs = np.zeros((n_envs, OBS_DIM), dtype=np.float32)
         self.default_joint_pos = policy.contract.default_joint_pos
@@ -686,8 +801,12 @@ class FallSimulator:
         return SimEnv(self.robot, self.config, features, self.max_steps, self.batch, slot)
 
     def step_physics(self, envs: Sequence[SimEnv], targets: np.ndarray) -> None:
-        """The running envs' substeps (falldata.sim.warp_simulator replaces this)."""
-        step_physics_serial(envs, targets)
+        """The running envs' substeps: on MuJoCo's batch (BatchPhysics) when the envs share one
+        model, else serially (falldata.sim.warp_simulator replaces this)."""
+        if self._physics is None:
+            step_physics_serial(envs, targets)
+        else:
+            self._physics.step(envs, targets)
 
     def run(self, specs: Sequence[EpisodeSpec], on_episode=None) -> list[EpisodeResult]:
         queue = deque(specs)

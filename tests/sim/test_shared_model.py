@@ -118,3 +118,37 @@ def test_envs_without_a_model_copy_give_the_copies_data():
     assert any("foot_slip" in r.realized for r in a)           # a slip window opened (and ended)
     kinds = {d.params.get("kind") for spec in specs for d in spec.factors if d.name == "foot_trip"}
     assert kinds == {"obstacles", "heightfield"}                # both trip geometries were in force
+
+
+def test_batch_physics_gives_the_serial_steps_data():
+    """FallSimulator steps its envs on mujoco.batch (BatchPhysics): a heightfield trip on serial
+    mj_step, a step that opens a contact window or raises a warning again on serial mj_step from
+    its start. The same episodes with every env on serial mj_step give the same frames and
+    outcomes, to the bit, over two run() calls on one simulator (the second after a bad-qacc
+    episode left its slot's simulation stopped)."""
+    from falldata.contracts.walking import NominalPolicy
+    from falldata.sim import simulator as S
+    from falldata.sim.config import GenerateConfig
+    from falldata.sim.episode import sample_episode
+    from falldata.sim.factors.cooccurrence import load_table
+    from falldata.sim.robot import build_robot
+
+    policy = NominalPolicy()
+    robot = build_robot(policy.contract)
+    config = GenerateConfig(seed=11)                 # its episode 6 diverges (MuJoCo's bad-qacc warning)
+    table = load_table()
+    first = [sample_episode(config, table, policy.contract.command_ranges, i) for i in range(0, 8)]
+    second = [sample_episode(config, table, policy.contract.command_ranges, i) for i in range(16, 24)]
+    batched, serial = S.FallSimulator(robot, policy, config, 8), S.FallSimulator(robot, policy, config, 8)
+    assert batched._physics is not None
+    serial._physics = None                            # step_physics_serial for every env
+    outcomes = []
+    for specs in (first, second):
+        for x, y in zip(batched.run(specs), serial.run(specs)):
+            assert (x.outcome, x.length, x.impact_sim_step, x.impact_geom, x.invalid_reason) == \
+                   (y.outcome, y.length, y.impact_sim_step, y.impact_geom, y.invalid_reason)
+            for name in x.frames:
+                np.testing.assert_array_equal(x.frames[name], y.frames[name], err_msg=name)
+            outcomes.append(x.outcome)
+    kinds = {d.params.get("kind") for spec in first + second for d in spec.factors if d.name == "foot_trip"}
+    assert {"invalid", "fall"} <= set(outcomes) and "heightfield" in kinds, (outcomes, kinds)
