@@ -769,7 +769,8 @@ class ActionHook(Protocol):
         units (PD target = default + action_scale * action, clipped to +-ACTION_CLIP), given the
         policy's `actions` [len(envs), 29]. A replacement's PD target is computed in its own
         precision (float64 from a controller), not the policy's float32. The hook may also edit an
-        env's PD gains through `env.model` (restored at the next episode start)."""
+        env's PD gains through `env.edit_model(PD_GAIN_FIELDS)` (restored at the next episode start;
+        `env.model` works too, but gives the env a model copy of its own to step on)."""
 
     def finish(self, env: SimEnv, result: EpisodeResult) -> None:
         """`env`'s episode ended with `result` (add per-step frames to `result.frames` here)."""
