@@ -47,7 +47,7 @@ from falldata.damage.metrics import DamageLayout
 from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S
-from falldata.sim.batch import batch_fields, load_simulation
+from falldata.sim.batch import batch_fields, load_simulation, rollout_recorded, step_serial_recorded, steps_on_batch
 from falldata.sim.restore import apply_model_edits
 from falldata.sim.robot import ROOT_BODY, SUBSTEPS, RobotModel
 from falldata.sim.shared_model import SharedModel
@@ -66,7 +66,7 @@ from policy.vulnerability import PartTouch, contact_parts
 MODEL_FIELDS = MUTABLE_MODEL_FIELDS + RANDOMIZED_MODEL_FIELDS
 #: The ones a mujoco.batch simulation can hold per env (not the heightfield: asset data, shared).
 BATCH_FIELDS = batch_fields(MODEL_FIELDS)
-#: What the batch records after every substep, for the impact terms.
+#: What the batch records after every substep, for the impact terms (the keys of FallEnv._records).
 RECORDED = ("sensordata", "qfrc_constraint", "cfrc_int")
 N_IMPACT = len(IMPACT_TERMS)
 ARM_JOINT_WORDS = ("shoulder", "elbow", "wrist")         # the 14 arm joints' names contain one of these
@@ -187,7 +187,7 @@ class FallEnv:
         mujoco.mj_resetData(model, data)
         mujoco.mj_setState(model, data, state, PHYSICS_STATE_SPEC)
         mujoco.mj_forward(model, data)
-        self.on_batch[k] = np.array_equal(model.hfield_data, self._pristine["hfield_data"])
+        self.on_batch[k] = steps_on_batch(self._serial, k)
         if self.on_batch[k]:
             load_simulation(self._batch, k, self._batch_fields, {f: getattr(model, f) for f in BATCH_FIELDS}, model, data)
         return data
@@ -213,22 +213,21 @@ class FallEnv:
     def _physics_step(self, targets: np.ndarray) -> tuple[list[SubstepSample], np.ndarray, np.ndarray, np.ndarray]:
         """Hold PD targets [N, J] over the substeps: (a SubstepSample of all envs per substep,
         qpos [N, nq], qvel [N, nv], the root body's subtree CoM [N, 3] of the last substep)."""
-        n, records = self.num_envs, self._records
+        records = self._records
         batched, serial = np.flatnonzero(self.on_batch), np.flatnonzero(~self.on_batch)
-        if len(batched) == n:
-            self._batch_ctrl[:, self.ids] = targets                             # held over the substeps
-            self._batch.rollout(SUBSTEPS, record=RECORDED, out=records)
+        self._batch_ctrl[np.ix_(batched, self.ids)] = targets[batched]          # held over the substeps
+        if len(serial) == 0:
+            rollout_recorded(self._batch, batched, records, SUBSTEPS)
         else:
-            # The batch's call releases the GIL: the serial envs step meanwhile, in this thread.
-            self._batch_ctrl[np.ix_(batched, self.ids)] = targets[batched]
-            rollout = self._rollout_thread.submit(self._batch.rollout, SUBSTEPS, record=RECORDED, ids=batched) \
+            # The batch's call releases the GIL: the serial envs step meanwhile, in this thread
+            # (into other rows of the records).
+            rollout = self._rollout_thread.submit(rollout_recorded, self._batch, batched, records, SUBSTEPS) \
                 if len(batched) else None
             for k in serial:
                 self.datas[k].ctrl[self.ids] = targets[k]
-                self._step_serial(int(k))
+                step_serial_recorded(self._serial.use(int(k)), self.datas[k], records, int(k), SUBSTEPS)
             if rollout is not None:
-                for name, values in rollout.result().items():
-                    records[name][batched] = values
+                rollout.result()
         samples = touch_substep_samples(self.touch, *(records[name].swapaxes(0, 1) for name in RECORDED), self.spec)
         qpos, qvel = self._batch_qpos.copy(), self._batch_qvel.copy()
         com = self._batch_com[:, self.root_body].copy()
@@ -236,14 +235,6 @@ class FallEnv:
             data = self.datas[k]
             qpos[k], qvel[k], com[k] = data.qpos, data.qvel, data.subtree_com[self.root_body]
         return samples, qpos, qvel, com
-
-    def _step_serial(self, k: int) -> None:
-        """Env k's substeps on MuJoCo's serial step, recorded as the batch records them."""
-        model, data = self._serial.use(k), self.datas[k]
-        sensordata, qfrc, cfrc = (self._records[name][k] for name in RECORDED)
-        for s in range(SUBSTEPS):
-            mujoco.mj_step(model, data)
-            sensordata[s], qfrc[s], cfrc[s] = data.sensordata, data.qfrc_constraint, data.cfrc_int
 
     def close(self) -> None:
         self._rollout_thread.shutdown()

@@ -27,7 +27,9 @@ from falldata.damage.metrics import DamageAccumulator, DamageLayout, DamageMetri
 from falldata.errors import FalldataError
 from falldata.protect.controllers import ProtectiveController, step_commands
 from falldata.sim.pd import NO_GAIN_SCALE, GainScale, actuator_ids, apply_pd_command
-from falldata.sim.batch import BATCH_STATE, batch_fields, load_simulation
+from falldata.sim.batch import (
+    BATCH_STATE, batch_fields, load_simulation, rollout_recorded, step_serial_recorded, steps_on_batch,
+)
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from falldata.sim.robot import SUBSTEPS, RobotModel
 from falldata.sim.shared_model import SharedModel
@@ -131,7 +133,7 @@ def rollout_protective_episodes(
             shared.load_from(k, t.model)
         else:
             shared.load_values(k, t.fields)
-    on_batch = np.array([np.array_equal(shared.values["hfield_data"][k], saved["hfield_data"]) for k in range(n)])
+    on_batch = np.array([steps_on_batch(shared, k) for k in range(n)])
     warnings_before = [d.warning[_BADQACC].number for d in datas]
     records = {name: np.zeros((n, SUBSTEPS, *shape)) for name, shape in (
         ("sensordata", (base.nsensordata,)), ("qfrc_constraint", (base.nv,)), ("cfrc_int", (base.nbody, 6)),
@@ -153,14 +155,12 @@ def rollout_protective_episodes(
                     for f in _PD_FIELDS:
                         expanded[f][k] = shared.values[f][k]
                     batch_ctrl[k] = datas[k].ctrl
-                out = batch.rollout(SUBSTEPS, record=tuple(records), ids=np.array(batched))
-                for name, values in out.items():
-                    records[name][batched] = values
+                rollout_recorded(batch, np.array(batched), records, SUBSTEPS)
                 for k in batched:                       # what the controllers read next
                     datas[k].qpos[:], datas[k].qvel[:] = batch_qpos[k], batch_qvel[k]
             for k in running:
                 if not on_batch[k]:
-                    _step_serial(shared.use(k), datas[k], records, k)
+                    step_serial_recorded(shared.use(k), datas[k], records, k, SUBSTEPS)
             # `base` holds the last running trial's fields and applied gains, as after serial
             # stepping: a controller that reads its model sees them (trials sharing `base`).
             shared.use(running[-1])
@@ -185,14 +185,6 @@ def rollout_protective_episodes(
             metrics = replace(metrics, diverged=True)
         results.append(metrics)
     return results
-
-
-def _step_serial(model: mujoco.MjModel, data: mujoco.MjData, records: dict[str, np.ndarray], k: int) -> None:
-    """Trial k's substeps on MuJoCo's serial step, recorded as the batch records them."""
-    for s in range(SUBSTEPS):
-        mujoco.mj_step(model, data)
-        for name, values in records.items():
-            values[k, s] = getattr(data, name)
 
 
 def rollout_protective_episode(

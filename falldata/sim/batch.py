@@ -14,6 +14,8 @@ import mujoco
 import numpy as np
 from mujoco.batch import Batch
 
+from falldata.sim.shared_model import SharedModel
+
 #: The state a batch simulation continues from: mj_step's whole input.
 BATCH_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 #: Model fields a batch cannot hold per simulation (asset data, shared by all of them).
@@ -33,3 +35,36 @@ def load_simulation(batch: Batch, k: int, expanded: Mapping[str, np.ndarray], fi
         values[k] = fields[name]
     batch.reset([k], stage=mujoco.mjtStage.mjSTAGE_NONE)
     mujoco.mj_getState(model, data, batch.state[k], BATCH_STATE)
+
+
+def steps_on_batch(shared: SharedModel, k: int) -> bool:
+    """Whether simulation k of `shared` can step on a batch made from shared's model: its values
+    of the asset fields (the heightfield) are the model's own."""
+    return not shared.edited(k).intersection(SHARED_ASSET_FIELDS)
+
+
+def rollout_recorded(batch: Batch, ids: np.ndarray, records: Mapping[str, np.ndarray], nstep: int,
+                     control: np.ndarray | None = None) -> None:
+    """Simulations `ids` advance `nstep` substeps, what `records` names ({MjData field: [nsim or
+    more, nstep, ...]}) recorded after each into their rows `ids`; `control` ([.., nstep, nu],
+    rows by simulation) gives each substep's ctrl, else the simulations' ctrl is held."""
+    ids = np.asarray(ids)
+    spec = int(mujoco.mjtState.mjSTATE_CTRL)
+    every = len(ids) == batch.nsim and all(len(v) == batch.nsim for v in records.values()) \
+        and np.array_equal(ids, np.arange(batch.nsim))
+    if every:                                          # straight into the records
+        batch.rollout(nstep, control=control, control_spec=spec, record=tuple(records), out=dict(records))
+        return
+    out = batch.rollout(nstep, control=None if control is None else control[ids], control_spec=spec,
+                        record=tuple(records), ids=ids)
+    for name, values in out.items():
+        records[name][ids] = values
+
+
+def step_serial_recorded(model: mujoco.MjModel, data: mujoco.MjData, records: Mapping[str, np.ndarray], k: int,
+                         nstep: int) -> None:
+    """`nstep` serial mj_steps of (`model`, `data`), recorded as rollout_recorded records row k."""
+    for s in range(nstep):
+        mujoco.mj_step(model, data)
+        for name, values in records.items():
+            values[k, s] = getattr(data, name)

@@ -42,7 +42,7 @@ from falldata.sim.factors import FACTOR_NAMES, EnvContext, FailureFactor, Propri
 from falldata.sim.falls import FallConfirmer, pelvis_tilt_rad
 from falldata.sim.columns import PHYSICS_STATE_SPEC, Feature, step_buffers
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy, build_observation
-from falldata.sim.batch import BATCH_STATE, batch_fields
+from falldata.sim.batch import BATCH_STATE, batch_fields, rollout_recorded, steps_on_batch
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from falldata.sim.robot import SIM_DT_S, SUBSTEPS, RobotModel
 from falldata.sim.shared_model import SharedModel
@@ -210,6 +210,8 @@ class SimEnv:
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._sensordata, self._cfrc_int = d.sensordata, d.cfrc_int
         self._substep_rows = tuple((self.sensor_buf[s], self.cfrc_buf[s]) for s in range(SUBSTEPS))
+        self._controls = np.zeros((SUBSTEPS, robot.model.nu))       # a step's per-substep ctrl
+        self._writes = np.zeros(SUBSTEPS, dtype=bool)               # where the latency queue writes it
         self._badqacc = d.warning[_BADQACC]
         self.command = batch.command[slot]
         self.last_action = batch.last_action[slot]
@@ -425,40 +427,32 @@ class SimEnv:
 
     def _queue_and_step(self, target: np.ndarray) -> None:
         """Queue `target` behind the active latency, then run the substeps, keeping sensors."""
-        pending, d, m = self.pending, self.data, self._stepping_model()
-        sim_step = self.sim_step
+        self.substep_controls(target, self._controls, self._writes)
+        self._run_substeps(self._controls, self._writes)
+
+    def replay_substeps(self, state: np.ndarray, controls: np.ndarray, writes: np.ndarray) -> None:
+        """This control step's substeps on serial mj_step from `state` (BATCH_STATE, taken before
+        it) with `controls` and `writes` (substep_controls'): what _queue_and_step does, for a
+        step the batch engine cannot finish alone (a first contact's geom, a warning)."""
+        mujoco.mj_setState(self._model, self.data, state, BATCH_STATE)
+        self._run_substeps(controls, writes)
+
+    def _run_substeps(self, controls: np.ndarray, writes: np.ndarray) -> None:
+        """The control step's SUBSTEPS mj_steps with `controls` [SUBSTEPS, nu], ctrl written
+        before substep 0 and where `writes` says the latency queue writes it (so that a reset by
+        MuJoCo in between keeps its zeros, as it would), keeping each one's sensors and cfrc_int
+        and opening a contact window at the first non-foot contact."""
+        d, m = self.data, self._stepping_model()
         sensordata, cfrc_int, found = self._sensordata, self._cfrc_int, self.nonfoot_found_adr
         step, count_nonzero = mujoco.mj_step, np.count_nonzero
-        watch = self._watch_contact
-        self._enqueue(target)
-        for sensor_row, cfrc_row in self._substep_rows:
-            if pending:
-                self._pop_due(sim_step)
+        sim_step, watch = self.sim_step, self._watch_contact
+        for s, (sensor_row, cfrc_row) in enumerate(self._substep_rows):
+            if s == 0 or writes[s]:
+                d.ctrl[:] = controls[s]
             step(m, d)
             sensor_row[:] = sensordata
             cfrc_row[:] = cfrc_int
             if watch and count_nonzero(sensordata[found]):
-                self.sim_step = sim_step
-                self._open_contact()
-                watch = False
-            sim_step += 1
-        self.sim_step = sim_step
-
-    def replay_substeps(self, state: np.ndarray, controls: np.ndarray, writes: np.ndarray) -> None:
-        """This control step's substeps on serial mj_step from `state` (BATCH_STATE, taken before
-        it) with `controls` [SUBSTEPS, nu] and `writes` (substep_controls'): what _queue_and_step
-        does, for a step the batch engine cannot finish alone (a first contact's geom, a warning)."""
-        d, m = self.data, self._stepping_model()
-        mujoco.mj_setState(m, d, state, BATCH_STATE)
-        sensordata, cfrc_int, found = self._sensordata, self._cfrc_int, self.nonfoot_found_adr
-        sim_step, watch = self.sim_step - SUBSTEPS, self._watch_contact
-        for s, ((sensor_row, cfrc_row), ctrl) in enumerate(zip(self._substep_rows, controls)):
-            if s == 0 or writes[s]:         # as _queue_and_step: ctrl is written when the queue gives it
-                d.ctrl[:] = ctrl
-            mujoco.mj_step(m, d)
-            sensor_row[:] = sensordata
-            cfrc_row[:] = cfrc_int
-            if watch and np.count_nonzero(sensordata[found]):
                 self.sim_step = sim_step
                 self._open_contact()
                 watch = False
@@ -702,14 +696,13 @@ class BatchPhysics:
         # Simulations the batch stopped (a warning): reset before they step again.
         self.stopped: set[int] = set()
         self.synced: list[int | None] = [None] * n_envs        # SharedModel version each simulation holds
-        self.record = ("sensordata", "cfrc_int")
-        self.out = {"sensordata": batch.sensor, "cfrc_int": batch.cfrc}
+        self.records = {"sensordata": batch.sensor, "cfrc_int": batch.cfrc}     # [slot, substep, ...]
 
     def step(self, envs: Sequence["SimEnv"], targets: np.ndarray) -> None:
         shared, engine = self.shared, self.engine
         on, serial = [], []
         for env, target in zip(envs, targets):
-            if env._shared is None or "hfield_data" in shared.edited(env.slot):
+            if env._shared is None or not steps_on_batch(shared, env.slot):
                 serial.append((env, target))
                 continue
             k = env.slot
@@ -730,28 +723,23 @@ class BatchPhysics:
         slots = np.array([env.slot for env in on])
         before = engine.state[slots].copy()
         warnings_before = engine.warning[slots, :, 1].copy()   # [n, mjNWARNING] counts
-        if len(on) == len(self.synced):                         # every slot, in slot order
-            engine.rollout(SUBSTEPS, control=self.ctrl, control_spec=int(mujoco.mjtState.mjSTATE_CTRL),
-                           record=self.record, out=self.out)
-        else:
-            out = engine.rollout(SUBSTEPS, control=self.ctrl[slots], control_spec=int(mujoco.mjtState.mjSTATE_CTRL),
-                                 record=self.record, ids=slots)
-            self.batch.sensor[slots], self.batch.cfrc[slots] = out["sensordata"], out["cfrc_int"]
+        rollout_recorded(engine, slots, self.records, SUBSTEPS, control=self.ctrl)
         Q, V, C, sensor = self.batch.qpos, self.batch.qvel, self.batch.ctrl, self.batch.sensor
         warned = (engine.warning[slots, :, 1] != warnings_before).any(axis=1).tolist()
         for row, env in enumerate(on):
             k, data = env.slot, env.data
-            env.sim_step += SUBSTEPS
             opened = env._watch_contact and np.count_nonzero(sensor[k][:, env.nonfoot_found_adr])
             if warned[row]:
                 self.stopped.add(k)
             if opened or warned[row]:
                 env.replay_substeps(before[row], self.ctrl[k], self.writes[k])
-            elif env.event_due_next_step():
-                engine.get_data(k, data)                        # derived fields too, for the factors
             else:
-                mujoco.mj_setState(env._model, data, engine.state[k], BATCH_STATE)
-                data.sensordata[:] = sensor[k, -1]
+                env.sim_step += SUBSTEPS
+                if env.event_due_next_step():
+                    engine.get_data(k, data)                    # derived fields too, for the factors
+                else:
+                    mujoco.mj_setState(env._model, data, engine.state[k], BATCH_STATE)
+                    data.sensordata[:] = sensor[k, -1]
             Q[k], V[k], C[k] = env._qpos, env._qvel, env._ctrl
 
 
