@@ -130,6 +130,34 @@ def _norm3(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.sqrt(out, out=out)
 
 
+def _nonfoot_rows(robot: RobotModel) -> np.ndarray:
+    """Rows of robot.body_ids (and its contact sensor tables) of the bodies that are not feet."""
+    foot = set(robot.foot_body_ids.tolist())
+    return np.array([i for i, b in enumerate(robot.body_ids) if b not in foot])
+
+
+def _state_columns(model: mujoco.MjModel, spec: int) -> tuple[slice, slice, slice]:
+    """Where qpos, qvel and ctrl sit in a `spec` state vector (mj_getState): its components come
+    in the order of their mjtState bits. Checked against mj_getState once."""
+    spec = int(spec)
+    parts = {int(mujoco.mjtState.mjSTATE_QPOS): model.nq, int(mujoco.mjtState.mjSTATE_QVEL): model.nv,
+             int(mujoco.mjtState.mjSTATE_CTRL): model.nu}
+    columns = []
+    for bit, size in parts.items():
+        offset = sum(mujoco.mj_stateSize(model, 1 << b) for b in range(bit.bit_length() - 1) if spec & (1 << b))
+        columns.append(slice(offset, offset + size))
+    data = mujoco.MjData(model)
+    data.qpos[:] = np.arange(model.nq) + 1.0
+    data.qvel[:] = np.arange(model.nv) + 1000.0
+    data.ctrl[:] = np.arange(model.nu) + 2000.0
+    state = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state, spec)
+    for col, want in zip(columns, (data.qpos, data.qvel, data.ctrl)):
+        if not np.array_equal(state[col], want):
+            raise RuntimeError("unexpected layout of MuJoCo's state vector")
+    return tuple(columns)
+
+
 class _Batch:
     """Storage shared by lockstep envs: one row per slot, so per-step work runs once for all."""
 
@@ -201,8 +229,7 @@ class SimEnv:
         self.max_steps = max_steps
         self.sensor_buf = batch.sensor[slot]            # [SUBSTEPS, nsensordata]
         self.cfrc_buf = batch.cfrc[slot]                # [SUBSTEPS, nbody, 6]
-        foot = set(robot.foot_body_ids.tolist())
-        self.nonfoot_rows = np.array([i for i, b in enumerate(robot.body_ids) if b not in foot])
+        self.nonfoot_rows = _nonfoot_rows(robot)
         self.nonfoot_found_adr = robot.body_contact_adr[self.nonfoot_rows, 0]
         self.nonfoot_force_adr = robot.body_contact_adr[self.nonfoot_rows, 1:4]   # [n, 3]
         # Live views of MjData (its arrays never move) and of this slot's substep rows.
@@ -697,50 +724,72 @@ class BatchPhysics:
         self.stopped: set[int] = set()
         self.synced: list[int | None] = [None] * n_envs        # SharedModel version each simulation holds
         self.records = {"sensordata": batch.sensor, "cfrc_int": batch.cfrc}     # [slot, substep, ...]
+        self.direct_writes = np.arange(SUBSTEPS) == 0           # ctrl written before substep 0 only
+        self.nonfoot_found_adr = robot.body_contact_adr[_nonfoot_rows(robot), 0]    # as SimEnv's
+        self.qpos_cols, self.qvel_cols, self.ctrl_cols = _state_columns(robot.model, BATCH_STATE)
 
     def step(self, envs: Sequence["SimEnv"], targets: np.ndarray) -> None:
-        shared, engine = self.shared, self.engine
-        on, serial = [], []
-        for env, target in zip(envs, targets):
-            if env._shared is None or not steps_on_batch(shared, env.slot):
-                serial.append((env, target))
-                continue
+        shared, engine, ctrl = self.shared, self.engine, self.ctrl
+        on, direct, direct_rows, serial = [], [], [], []
+        for row, env in enumerate(envs):
             k = env.slot
+            if env._shared is None or not steps_on_batch(shared, k):
+                serial.append(row)
+                continue
             if self.synced[k] != shared.version(k):
                 for name, values in self.expanded.items():
                     values[k] = shared.values[name][k]
                 self.synced[k] = shared.version(k)
-            env.substep_controls(target, self.ctrl[k], self.writes[k])
+            if env._delaying or env.pending:
+                env.substep_controls(targets[row], ctrl[k], self.writes[k])
+            else:
+                # No latency: the target is every substep's ctrl, written before substep 0
+                # (substep_controls' result, for all such envs at once below; env.data's ctrl
+                # is the rollout's last control once the state is mirrored back).
+                direct.append(k)
+                direct_rows.append(row)
             if k in self.stopped:
                 engine.reset([k], stage=mujoco.mjtStage.mjSTAGE_NONE)
                 self.stopped.discard(k)
             mujoco.mj_getState(env._model, env.data, engine.state[k], BATCH_STATE)
             on.append(env)
+        if direct:
+            ctrl[direct] = targets[direct_rows][:, None, :]
+            self.writes[direct] = self.direct_writes
         if serial:
-            step_physics_serial([e for e, _ in serial], np.array([t for _, t in serial]))
+            step_physics_serial([envs[row] for row in serial], targets[serial])
         if not on:
             return
         slots = np.array([env.slot for env in on])
         before = engine.state[slots].copy()
         warnings_before = engine.warning[slots, :, 1].copy()   # [n, mjNWARNING] counts
-        rollout_recorded(engine, slots, self.records, SUBSTEPS, control=self.ctrl)
-        Q, V, C, sensor = self.batch.qpos, self.batch.qvel, self.batch.ctrl, self.batch.sensor
+        rollout_recorded(engine, slots, self.records, SUBSTEPS, control=ctrl)
+        sensor = self.batch.sensor
         warned = (engine.warning[slots, :, 1] != warnings_before).any(axis=1).tolist()
+        touched = sensor[slots][:, :, self.nonfoot_found_adr].any(axis=(1, 2)).tolist()
+        mirrored = []                                           # rows whose MjData is the batch's state
         for row, env in enumerate(on):
             k, data = env.slot, env.data
-            opened = env._watch_contact and np.count_nonzero(sensor[k][:, env.nonfoot_found_adr])
             if warned[row]:
                 self.stopped.add(k)
-            if opened or warned[row]:
-                env.replay_substeps(before[row], self.ctrl[k], self.writes[k])
+            if warned[row] or (env._watch_contact and touched[row]):
+                env.replay_substeps(before[row], ctrl[k], self.writes[k])
+                self.batch.qpos[k], self.batch.qvel[k], self.batch.ctrl[k] = env._qpos, env._qvel, env._ctrl
+                continue
+            env.sim_step += SUBSTEPS
+            if (env._ending or env._awaiting) and env.event_due_next_step():
+                engine.get_data(k, data)                        # derived fields too, for the factors
             else:
-                env.sim_step += SUBSTEPS
-                if env.event_due_next_step():
-                    engine.get_data(k, data)                    # derived fields too, for the factors
-                else:
-                    mujoco.mj_setState(env._model, data, engine.state[k], BATCH_STATE)
-                    data.sensordata[:] = sensor[k, -1]
-            Q[k], V[k], C[k] = env._qpos, env._qvel, env._ctrl
+                mujoco.mj_setState(env._model, data, engine.state[k], BATCH_STATE)
+                data.sensordata[:] = sensor[k, -1]
+            mirrored.append(row)
+        if mirrored:
+            # The mirrored envs' qpos / qvel / ctrl, straight from the batch's state vectors.
+            ks = slots[mirrored] if len(mirrored) < len(slots) else slots
+            state = engine.state[ks]
+            self.batch.qpos[ks] = state[:, self.qpos_cols]
+            self.batch.qvel[ks] = state[:, self.qvel_cols]
+            self.batch.ctrl[ks] = state[:, self.ctrl_cols]
 
 
 class ActionHook(Protocol):
