@@ -152,3 +152,8 @@ def test_batch_physics_gives_the_serial_steps_data():
             outcomes.append(x.outcome)
     kinds = {d.params.get("kind") for spec in first + second for d in spec.factors if d.name == "foot_trip"}
     assert {"invalid", "fall"} <= set(outcomes) and "heightfield" in kinds, (outcomes, kinds)
+    # Both control paths of BatchPhysics: envs whose targets go straight into ctrl and envs
+    # whose targets wait in a latency queue (system_delay) step side by side in each run().
+    for specs in (first, second):
+        delayed = ["system_delay" in {d.name for d in spec.factors} for spec in specs]
+        assert any(delayed) and not all(delayed)
