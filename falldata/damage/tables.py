@@ -163,3 +163,25 @@ def format_peak_locations(locations: Mapping[str, dict]) -> str:
                  for field, _ in PEAK_LOCATION_COLUMNS]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def illegal_part_shares(per_controller: Mapping[str, Sequence[Mapping]], part_names: Sequence[str]) -> dict:
+    """Per controller: {part: share of its non-diverged trials in which that protected part
+    (head, a hand) had an illegal contact}, from each trial's `illegal_parts` ("a,b" names).
+    N_illegal counts a trial once whatever touched; this says which part the controller fails
+    to keep off the ground or the body."""
+    out: dict = {}
+    for name, trials in per_controller.items():
+        kept = [t for t in trials if not t.get("diverged")]
+        touched = [set(filter(None, str(t["illegal_parts"]).split(","))) for t in kept]
+        out[name] = {part: float(sum(part in parts for parts in touched) / max(len(kept), 1)) for part in part_names}
+    return out
+
+
+def format_illegal_parts(shares: Mapping[str, Mapping[str, float]]) -> str:
+    """Markdown of illegal_part_shares: one row per controller, one column per part."""
+    parts = list(next(iter(shares.values())))
+    lines = ["| method | " + " | ".join(parts) + " |", "|" + "---|" * (len(parts) + 1)]
+    for name, row in shares.items():
+        lines.append(f"| {name} | " + " | ".join(f"{100 * row[p]:.0f}%" for p in parts) + " |")
+    return "\n".join(lines)

@@ -30,9 +30,9 @@ import pyarrow as pa
 from falldata.protect.controllers import check_controller_name, make_controller
 from falldata.protect.rollout import TRIAL_MODEL_FIELDS, ProtectiveTrial, rollout_protective_episodes
 from falldata.damage.metrics import DamageLayout
-from falldata.damage.tables import (TABLE_COLUMNS, format_paired_table, format_peak_locations, format_split_table,
-                                    format_table, paired_difference, peak_locations, split_by_time_to_impact,
-                                    summarise)
+from falldata.damage.tables import (TABLE_COLUMNS, format_illegal_parts, format_paired_table, format_peak_locations,
+                                    format_split_table, format_table, illegal_part_shares, paired_difference,
+                                    peak_locations, split_by_time_to_impact, summarise)
 from falldata.dataset.layout import atomic_write_bytes, atomic_write_json, parquet_bytes
 from falldata.errors import FalldataError
 from falldata.protect.init_states import open_init_states, state_gain_scales
@@ -96,7 +96,8 @@ def _run_trials(controller_name: str, rows: list[dict]) -> list[dict]:
     layout = _WORKER["layout"]
     return [{**{key: v for key, v in asdict(m).items() if np.isscalar(v)},
              "tau_joint": robot.joint_names[int(np.argmax(m.joint_torque_peak_nm))],
-             "f_contact_link": layout.link_names[int(np.argmax(m.contact_force_peak_n))]} for m in metrics]
+             "f_contact_link": layout.link_names[int(np.argmax(m.contact_force_peak_n))],
+             "illegal_parts": ",".join(part for part, steps in m.illegal_steps_by_part.items() if steps)} for m in metrics]
 
 
 def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = None, limit: int | None = None,
@@ -161,11 +162,14 @@ def eval_damage(init_dir: Path, controllers: list[str], workers: int | None = No
     locations = peak_locations(per_controller)
     table += ("\n\nWhere the peaks are (most frequent joint of tau and link of f_contact, share of trials):\n\n"
               + format_peak_locations(locations))
+    parts = illegal_part_shares(per_controller, DamageLayout.from_robot(robot).part_names)
+    table += ("\n\nWhich protected parts touched (share of trials with an illegal contact of that part):\n\n"
+              + format_illegal_parts(parts))
     atomic_write_bytes(out_dir / "trials.parquet", _trials_parquet(per_controller))
     atomic_write_bytes(out_dir / "damage.md", (table + "\n").encode())
     atomic_write_json(out_dir / "damage.json", {"n_states": n, "controllers": summaries, "reference": reference,
                                                 "paired_vs_reference": paired, "by_time_to_impact": split,
-                                                "peak_locations": locations})
+                                                "peak_locations": locations, "illegal_parts": parts})
     return {"table": table, "summaries": summaries, "paired": paired, "n_states": n, "out_dir": str(out_dir)}
 
 

@@ -137,6 +137,22 @@ def test_peak_locations_count_the_most_frequent_joint_and_link_per_controller():
     assert "| damping | waist_pitch 50%, hip 25% | knee 50%, torso 50% |" in table
 
 
+@pytest.mark.unit
+def test_illegal_part_shares_count_each_part_per_trial():
+    from falldata.damage.tables import format_illegal_parts, illegal_part_shares
+
+    trial = lambda parts, diverged=False: {"illegal_parts": parts, "diverged": diverged}  # noqa: E731
+    per_controller = {
+        "damping": [trial("head,left_hand"), trial("left_hand"), trial(""), trial("right_hand")],
+        "policy": [trial(""), trial("head", diverged=True), trial("left_hand")],
+    }
+    shares = illegal_part_shares(per_controller, ("head", "left_hand", "right_hand"))
+    assert shares["damping"] == {"head": 0.25, "left_hand": 0.5, "right_hand": 0.25}
+    assert shares["policy"] == {"head": 0.0, "left_hand": 0.5, "right_hand": 0.0}    # the diverged trial left out
+    table = format_illegal_parts(shares)
+    assert "| method | head | left_hand | right_hand |" in table and "| damping | 25% | 50% | 25% |" in table
+
+
 def test_restored_stage_two_state_continues_the_recording(trained_small, robot):
     dataset = open_dataset(trained_small[0])
     episodes = dataset.episodes()
@@ -190,6 +206,13 @@ def test_eval_damage_rows_and_bad_input(trained_small, robot, tmp_path):
     assert set(trials["tau_joint"]) <= set(robot.joint_names)
     assert set(trials["f_contact_link"]) <= set(layout.link_names)
     assert "Where the peaks are" in (init / "eval" / "damage.md").read_text()
+    # Which protected parts touched: the trial's names are parts of the layout, and a trial
+    # names a part exactly when it counts an illegal contact.
+    for parts, illegal in zip(trials["illegal_parts"], trials["illegal_contact"]):
+        assert set(filter(None, parts.split(","))) <= set(layout.part_names) and bool(parts) == illegal
+    shares = json.loads((init / "eval" / "damage.json").read_text())["illegal_parts"]
+    assert set(shares) == {"nominal", "damping"} and set(shares["damping"]) == set(layout.part_names)
+    assert "Which protected parts touched" in (init / "eval" / "damage.md").read_text()
     split = json.loads((init / "eval" / "damage.json").read_text())["by_time_to_impact"]
     assert sum(row["n_states"] for row in split) == n                   # every Stage II state has a bin
     # J in both forms: per trial, in the summaries and in the paired differences.
