@@ -136,28 +136,6 @@ def _nonfoot_rows(robot: RobotModel) -> np.ndarray:
     return np.array([i for i, b in enumerate(robot.body_ids) if b not in foot])
 
 
-def _state_columns(model: mujoco.MjModel, spec: int) -> tuple[slice, slice, slice]:
-    """Where qpos, qvel and ctrl sit in a `spec` state vector (mj_getState): its components come
-    in the order of their mjtState bits. Checked against mj_getState once."""
-    spec = int(spec)
-    parts = {int(mujoco.mjtState.mjSTATE_QPOS): model.nq, int(mujoco.mjtState.mjSTATE_QVEL): model.nv,
-             int(mujoco.mjtState.mjSTATE_CTRL): model.nu}
-    columns = []
-    for bit, size in parts.items():
-        offset = sum(mujoco.mj_stateSize(model, 1 << b) for b in range(bit.bit_length() - 1) if spec & (1 << b))
-        columns.append(slice(offset, offset + size))
-    data = mujoco.MjData(model)
-    data.qpos[:] = np.arange(model.nq) + 1.0
-    data.qvel[:] = np.arange(model.nv) + 1000.0
-    data.ctrl[:] = np.arange(model.nu) + 2000.0
-    state = np.empty(mujoco.mj_stateSize(model, spec))
-    mujoco.mj_getState(model, data, state, spec)
-    for col, want in zip(columns, (data.qpos, data.qvel, data.ctrl)):
-        if not np.array_equal(state[col], want):
-            raise RuntimeError("unexpected layout of MuJoCo's state vector")
-    return tuple(columns)
-
-
 class _Batch:
     """Storage shared by lockstep envs: one row per slot, so per-step work runs once for all."""
 
@@ -726,7 +704,8 @@ class BatchPhysics:
         self.records = {"sensordata": batch.sensor, "cfrc_int": batch.cfrc}     # [slot, substep, ...]
         self.direct_writes = np.arange(SUBSTEPS) == 0           # ctrl written before substep 0 only
         self.nonfoot_found_adr = robot.body_contact_adr[_nonfoot_rows(robot), 0]    # as SimEnv's
-        self.qpos_cols, self.qvel_cols, self.ctrl_cols = _state_columns(robot.model, BATCH_STATE)
+        # Live views of the simulations' qpos / qvel / ctrl inside their state rows (`bind`).
+        self.state_qpos, self.state_qvel, self.state_ctrl = (self.engine.bind(f) for f in ("qpos", "qvel", "ctrl"))
 
     def step(self, envs: Sequence["SimEnv"], targets: np.ndarray) -> None:
         shared, engine, ctrl = self.shared, self.engine, self.ctrl
@@ -784,12 +763,11 @@ class BatchPhysics:
                 data.sensordata[:] = sensor[k, -1]
             mirrored.append(row)
         if mirrored:
-            # The mirrored envs' qpos / qvel / ctrl, straight from the batch's state vectors.
+            # The mirrored envs' qpos / qvel / ctrl, straight from the batch's state rows.
             ks = slots[mirrored] if len(mirrored) < len(slots) else slots
-            state = engine.state[ks]
-            self.batch.qpos[ks] = state[:, self.qpos_cols]
-            self.batch.qvel[ks] = state[:, self.qvel_cols]
-            self.batch.ctrl[ks] = state[:, self.ctrl_cols]
+            self.batch.qpos[ks] = self.state_qpos[ks]
+            self.batch.qvel[ks] = self.state_qvel[ks]
+            self.batch.ctrl[ks] = self.state_ctrl[ks]
 
 
 class ActionHook(Protocol):
