@@ -183,10 +183,13 @@ def generate_dataset(
             yield next_shard, episodes
             next_shard += 1
 
+    # The tasks next_shards will hand out, where known (an --episodes run): executors then put
+    # several shards in one task (falldata.sim.executors.TaskGroups).
+    total_shards = None if episodes is None else len(repairs) + max(-(-episodes // episodes_per_shard) - next_shard, 0)
     setup = WorkerSetup(policy=policy, robot_xml=robot_xml, config=config, n_envs=min(episodes_per_shard, 16),
                         warp_worlds=warp_worlds or 0)
     try:
-        run_shards(setup, next_shards, writer.add, on_episode, workers, executor, ray_address)
+        run_shards(setup, next_shards, writer.add, on_episode, workers, executor, ray_address, total_shards)
     finally:
         bar.close()
         writer.close()

@@ -1,11 +1,16 @@
 """Where shards are simulated: in this process, in local worker processes, or on Ray.
 
-Every executor runs the same function, `simulate_shard(setup, shard_index, episodes)`,
-and hands back (shard_index, results). `episodes` is the run's episode count (the shard's
-episodes are cut at it; None: no limit), or a tuple of episode indices to run, `shard_index`
-then being the task's key (the closed loop re-simulates only the episodes whose protection
-engages, a batch of them per task). Workers only simulate; the caller writes the
-shards, so a retried task can never write a shard twice.
+Every executor runs the same function, `simulate_shards(setup, tasks)`, on a group of
+(shard_index, episodes) tasks, and hands back (shard_index, results) per task. `episodes` is
+the run's episode count (the shard's episodes are cut at it; None: no limit), or a tuple of
+episode indices to run, `shard_index` then being the task's key (the closed loop re-simulates
+only the episodes whose protection engages, a batch of them per task). Workers only simulate;
+the caller writes the shards, so a retried task can never write a shard twice.
+
+A group's episodes run in one `FallSimulator.run`, so the simulator's slots refill across
+shard boundaries instead of draining at the end of every shard (the per-step work is shared
+by the running envs: fewer of them pay more each). An episode's frames do not depend on the
+episodes that share its batch (tests/sim/test_simulator.py), so grouping changes no data.
 """
 
 from __future__ import annotations
@@ -78,15 +83,49 @@ def shard_episode_ids(shard_index: int, episodes_per_shard: int,
     return range(first, last if episode_limit is None else min(last, episode_limit))
 
 
-def simulate_shard(setup: WorkerSetup, shard_index: int, episode_limit: int | None | tuple[int, ...],
-                   on_episode=None):
+def simulate_shards(setup: WorkerSetup, tasks, on_episode=None) -> list[tuple[int, list]]:
+    """(shard_index, results) of each (shard_index, episode limit) task, all of the tasks'
+    episodes run on the worker's simulator at once (its slots refilled as episodes end)."""
     cache = _simulator(setup)
     config = setup.config
-    specs = [
-        sample_episode(config, cache["table"], cache["policy"].contract.command_ranges, i)
-        for i in shard_episode_ids(shard_index, config.episodes_per_shard, episode_limit)
-    ]
-    return shard_index, cache["sim"].run(specs, on_episode=on_episode)
+    ids = [shard_episode_ids(shard_index, config.episodes_per_shard, limit) for shard_index, limit in tasks]
+    specs = [sample_episode(config, cache["table"], cache["policy"].contract.command_ranges, i)
+             for task_ids in ids for i in task_ids]
+    results = iter(cache["sim"].run(specs, on_episode=on_episode))
+    return [(shard_index, [next(results) for _ in task_ids]) for (shard_index, _), task_ids in zip(tasks, ids)]
+
+
+def simulate_shard(setup: WorkerSetup, shard_index: int, episode_limit: int | None | tuple[int, ...],
+                   on_episode=None):
+    """(shard_index, results) of one task (simulate_shards of one)."""
+    return simulate_shards(setup, [(shard_index, episode_limit)], on_episode)[0]
+
+
+#: At most this many shards per task of a local executor (a worker holds a task's results in memory).
+MAX_SHARDS_PER_TASK = 4
+
+
+class TaskGroups:
+    """How many shards go into the next task: up to MAX_SHARDS_PER_TASK; with several workers,
+    only while each of them still gets two more tasks of that size (so the last tasks are short
+    and the workers finish together); one at a time when the run's shard count is not known
+    (`total` None: a --falls run, whose target is checked after each shard)."""
+
+    def __init__(self, total: int | None, workers: int):
+        self.remaining, self.workers = total, workers
+
+    def size(self) -> int:
+        if self.remaining is None:
+            return 1
+        share = self.remaining if self.workers == 1 else self.remaining // (2 * self.workers)
+        return max(1, min(MAX_SHARDS_PER_TASK, share))
+
+    def take(self, next_shards) -> list:
+        """The next task's (shard, limit) pairs from `next_shards(capacity)` (empty: none left)."""
+        tasks = list(next_shards(self.size()))
+        if self.remaining is not None:
+            self.remaining = max(self.remaining - len(tasks), 0)
+        return tasks
 
 
 # -- local processes -----------------------------------------------------------------------
@@ -98,32 +137,34 @@ def _init_process(progress_queue) -> None:
     _PROGRESS_QUEUE = progress_queue
 
 
-def _simulate_in_process(setup, shard_index, episode_limit):
-    return simulate_shard(setup, shard_index, episode_limit,
-                          on_episode=lambda result: _PROGRESS_QUEUE.put(bool(result.fell)))
+def _simulate_in_process(setup, tasks):
+    return simulate_shards(setup, tasks, on_episode=lambda result: _PROGRESS_QUEUE.put(bool(result.fell)))
 
 
 class InlineExecutor:
-    """Runs shards one after another in this process (workers=1)."""
+    """Runs tasks one after another in this process (workers=1)."""
 
-    def __init__(self, setup: WorkerSetup, on_episode: Callable[[bool], None]):
+    def __init__(self, setup: WorkerSetup, on_episode: Callable[[bool], None], total_shards: int | None = None):
         self.setup, self.on_episode = setup, on_episode
+        self.groups = TaskGroups(total_shards, 1)
 
     def run(self, next_shards, deliver) -> None:
-        while tasks := list(next_shards(1)):
-            for shard_index, limit in tasks:
-                deliver(*simulate_shard(self.setup, shard_index, limit, lambda r: self.on_episode(bool(r.fell))))
+        while tasks := self.groups.take(next_shards):
+            for shard_index, results in simulate_shards(self.setup, tasks, lambda r: self.on_episode(bool(r.fell))):
+                deliver(shard_index, results)
 
     def close(self) -> None:
         pass
 
 
 class ProcessExecutor:
-    """A pool of worker processes, two shards in flight per worker."""
+    """A pool of worker processes, two tasks in flight per worker."""
 
-    def __init__(self, setup: WorkerSetup, workers: int, on_episode: Callable[[bool], None]):
+    def __init__(self, setup: WorkerSetup, workers: int, on_episode: Callable[[bool], None],
+                 total_shards: int | None = None):
         context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         self.setup, self.workers, self.on_episode = setup, workers, on_episode
+        self.groups = TaskGroups(total_shards, workers)
         self.progress = context.Queue()
         self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=context,
                                         initializer=_init_process, initargs=(self.progress,))
@@ -138,14 +179,15 @@ class ProcessExecutor:
     def run(self, next_shards, deliver) -> None:
         in_flight: set[Future] = set()
         while True:
-            for shard_index, limit in next_shards(2 * self.workers - len(in_flight)):
-                in_flight.add(self.pool.submit(_simulate_in_process, self.setup, shard_index, limit))
+            while len(in_flight) < 2 * self.workers and (tasks := self.groups.take(next_shards)):
+                in_flight.add(self.pool.submit(_simulate_in_process, self.setup, tasks))
             if not in_flight:
                 return
             done, in_flight = wait(in_flight, timeout=0.2, return_when=FIRST_COMPLETED)
             self._drain()
             for future in done:
-                deliver(*future.result())
+                for shard_index, results in future.result():
+                    deliver(shard_index, results)
 
     def close(self) -> None:
         self._drain()
@@ -225,18 +267,20 @@ class WarpExecutor:
 
 
 def run_shards(setup: WorkerSetup, next_shards, deliver, on_episode: Callable[[bool], None], workers: int,
-               executor: str = "process", ray_address: str | None = None) -> None:
+               executor: str = "process", ray_address: str | None = None, total_shards: int | None = None) -> None:
     """Simulate the (shard, episode limit) tasks `next_shards(capacity)` hands out and `deliver`
-    each (shard_index, results): on Ray, in this process (workers=1) or in `workers` processes;
-    on MuJoCo Warp (config.backend "warp") in this process, many shards at once."""
+    each (shard_index, results): on Ray (one shard per task), in this process (workers=1) or in
+    `workers` processes (several shards per task when `total_shards`, the count `next_shards`
+    will hand out, is known: TaskGroups); on MuJoCo Warp (config.backend "warp") in this
+    process, many shards at once."""
     if setup.config.backend == "warp":
         runner = WarpExecutor(setup, on_episode)
     elif executor == "ray":
         runner = RayExecutor(setup, ray_address, on_episode)
     elif workers == 1:
-        runner = InlineExecutor(setup, on_episode)
+        runner = InlineExecutor(setup, on_episode, total_shards)
     else:
-        runner = ProcessExecutor(setup, workers, on_episode)
+        runner = ProcessExecutor(setup, workers, on_episode, total_shards)
     try:
         runner.run(next_shards, deliver)
     finally:
