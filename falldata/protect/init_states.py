@@ -186,7 +186,10 @@ def _lowest_clearance_height(model, data, robot: RobotModel) -> float:
     for _ in range(30):
         mid = 0.5 * (low + high)
         data.qpos[2] = mid
-        mujoco.mj_forward(model, data)
+        # The contacts of this pose: mj_forward's kinematics and collision stages only (the same
+        # contact list, without the dynamics a full mj_forward computes 30 times per state).
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_collision(model, data)
         touching = any(
             model.body_weldid[model.geom_bodyid[g1]] == 0 or model.body_weldid[model.geom_bodyid[g2]] == 0
             for g1, g2, dist in zip(data.contact.geom1[: data.ncon], data.contact.geom2[: data.ncon],
@@ -335,6 +338,7 @@ def sample_init(
     rejected = {REJECT_PENETRATION: 0, REJECT_SELF_COLLISION: 0}
     offered = 0
     models: dict[tuple[str, int], mujoco.MjModel] = {}
+    data = mujoco.MjData(robot.model)          # reset and reused by restore_step (no MjData per state)
     with counter(label, total, progress) as advance:
         for candidate in make_candidates(advance):
             offered += 1
@@ -343,7 +347,7 @@ def sample_init(
             if key not in models:
                 models[key] = episode_model(robot, candidate.factors_json, time_s)
             model = models[key]
-            data = restore_step(model, candidate.physics_state)
+            data = restore_step(model, candidate.physics_state, data)
             reason = rejection_reason(model, data, adjacent, validity)
             if reason is None:
                 kept.append(candidate)
