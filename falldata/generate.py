@@ -24,7 +24,7 @@ from falldata.dataset.storage import Storage
 from falldata.dataset.writer import DatasetWriter
 from falldata.errors import FalldataError
 from falldata.progress import Progress
-from falldata.sim.executors import RayExecutor, WorkerSetup, run_shards, shard_episode_ids
+from falldata.sim.executors import MAX_SHARDS_PER_TASK, RayExecutor, WorkerSetup, run_shards, shard_episode_ids
 from falldata.sim.factors.cooccurrence import load_table, read_settings_file
 from falldata.sim.columns import check_record_profile, recorded_features
 from falldata.contracts.walking import NominalPolicy
@@ -36,6 +36,10 @@ BACKENDS = ("cpu", "warp")
 #: mirror 1.4 MB, its frame buffers 1.2 MB), and on Warp's CPU device.
 WARP_WORLDS_GPU = 1024
 WARP_WORLDS_CPU = 16
+#: Lockstep envs of a worker's simulator: its per-step work (observation, peaks, the policy's ONNX
+#: call, the batch rollout's dispatch) is shared by the running envs, so more envs pay less each;
+#: 32 ran the simulator ~10% faster per env step than 16 (README, Engine, fifth pass).
+LOCKSTEP_ENVS = 32
 
 
 @dataclass
@@ -186,8 +190,8 @@ def generate_dataset(
     # The tasks next_shards will hand out, where known (an --episodes run): executors then put
     # several shards in one task (falldata.sim.executors.TaskGroups).
     total_shards = None if episodes is None else len(repairs) + max(-(-episodes // episodes_per_shard) - next_shard, 0)
-    setup = WorkerSetup(policy=policy, robot_xml=robot_xml, config=config, n_envs=min(episodes_per_shard, 16),
-                        warp_worlds=warp_worlds or 0)
+    setup = WorkerSetup(policy=policy, robot_xml=robot_xml, config=config,
+                        n_envs=min(episodes_per_shard * MAX_SHARDS_PER_TASK, LOCKSTEP_ENVS), warp_worlds=warp_worlds or 0)
     try:
         run_shards(setup, next_shards, writer.add, on_episode, workers, executor, ray_address, total_shards)
     finally:

@@ -20,14 +20,18 @@ def projected_gravity(quat: np.ndarray) -> np.ndarray:
 
 
 def roll_pitch_gravity(quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`roll_pitch` and `projected_gravity` of [n, 4] quaternions: ([n, 2], [n, 3]); same operations."""
+    """`roll_pitch` and `projected_gravity` of [n, 4] quaternions: ([n, 2], [n, 3]); same operations.
+
+    (Written into preallocated outputs, and the clip as maximum-then-minimum, the same values as
+    np.clip without its Python-level dispatch: this runs every control step of every env.)"""
     w, x, y, z = quat.T
     xx_yy = 2.0 * (x * x + y * y)
-    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - xx_yy)
-    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    angles = np.empty((len(quat), 2))
+    np.arctan2(2.0 * (w * x + y * z), 1.0 - xx_yy, out=angles[:, 0])
+    np.arcsin(np.minimum(np.maximum(2.0 * (w * y - z * x), -1.0), 1.0), out=angles[:, 1])
     gravity = np.empty((len(quat), 3))
     gravity[:, 0] = 2.0 * (x * z - w * y)
     gravity[:, 1] = 2.0 * (y * z + w * x)
     gravity[:, 2] = 1.0 - xx_yy
     np.negative(gravity, out=gravity)
-    return np.stack([roll, pitch], axis=1), gravity
+    return angles, gravity

@@ -342,6 +342,8 @@ class SimEnv:
         Onsets wait while a contact's confirmation window is open and never come after a
         fall (they would perturb a robot on the ground); ends always happen on time.
         """
+        if not self.event_due(self.time_s):
+            return                                      # nothing to apply: no model or state touched
         if self._shared is not None:
             # The factors edit the shared model holding this env's fields; what they changed is
             # kept as this env's values.
@@ -464,13 +466,18 @@ class SimEnv:
             sim_step += 1
         self.sim_step = sim_step
 
-    def event_due_next_step(self) -> bool:
-        """Whether the next control step's apply_onsets will read this env's data: a timed factor
-        ends, or an onset is due while no contact window is open."""
-        t = (self.step + 1) * CONTROL_DT_S + 1e-9
+    def event_due(self, time_s: float) -> bool:
+        """Whether apply_onsets at `time_s` has work (and reads this env's data): a timed factor
+        ends, or an onset is due (or waits for its factor to be ready) while no contact window
+        is open. Conservative by 1e-9 s, _apply_onsets' tolerance on ends."""
+        t = time_s + 1e-9
         if any(t >= end_s for end_s, _, _ in self._ending):
             return True
         return self._watch_contact and any(t >= draw.onset_s for _, draw in self._awaiting)
+
+    def event_due_next_step(self) -> bool:
+        """Whether the next control step's apply_onsets will read this env's data."""
+        return self.event_due((self.step + 1) * CONTROL_DT_S)
 
     def _open_contact(self, sensordata: np.ndarray | None = None, contact_pairs=None) -> None:
         """Open a confirmation window for the first non-foot body (and geom) touching the world now
@@ -701,6 +708,7 @@ class BatchPhysics:
         # Simulations the batch stopped (a warning): reset before they step again.
         self.stopped: set[int] = set()
         self.synced: list[int | None] = [None] * n_envs        # SharedModel version each simulation holds
+        self.batchable = [True] * n_envs                        # steps_on_batch at that version
         self.records = {"sensordata": batch.sensor, "cfrc_int": batch.cfrc}     # [slot, substep, ...]
         self.direct_writes = np.arange(SUBSTEPS) == 0           # ctrl written before substep 0 only
         self.nonfoot_found_adr = robot.body_contact_adr[_nonfoot_rows(robot), 0]    # as SimEnv's
@@ -712,13 +720,19 @@ class BatchPhysics:
         on, direct, direct_rows, serial = [], [], [], []
         for row, env in enumerate(envs):
             k = env.slot
-            if env._shared is None or not steps_on_batch(shared, k):
+            if env._shared is None:
                 serial.append(row)
                 continue
-            if self.synced[k] != shared.version(k):
-                for name, values in self.expanded.items():
-                    values[k] = shared.values[name][k]
-                self.synced[k] = shared.version(k)
+            version = shared.version(k)
+            if self.synced[k] != version:                       # the env's fields changed
+                self.batchable[k] = steps_on_batch(shared, k)
+                if self.batchable[k]:
+                    for name, values in self.expanded.items():
+                        values[k] = shared.values[name][k]
+                self.synced[k] = version
+            if not self.batchable[k]:
+                serial.append(row)
+                continue
             if env._delaying or env.pending:
                 env.substep_controls(targets[row], ctrl[k], self.writes[k])
             else:
