@@ -3,10 +3,10 @@
     python bench/generate.py [--episodes N] [--envs E] [--seed S] [--rounds R] [--skip-generate]
 
 (a) the lockstep simulator alone (`FallSimulator`, 1 process), run task by task as a
-    one-worker `falldata generate` runs it (one `run()` per task of up to
-    MAX_SHARDS_PER_TASK shards, falldata.sim.executors.TaskGroups), next to one `run()` per
-    shard (how generate ran before tasks grouped shards; best of two alternations each), and
-    as one `run()` over all N specs (slots refilled as episodes end);
+    one-worker `falldata generate` runs it (LOCKSTEP_ENVS envs, one `run()` per task of up to
+    MAX_SHARDS_PER_TASK shards, falldata.sim.executors.TaskGroups), next to (a0) 16 envs and
+    one `run()` per shard (how generate ran before tasks grouped shards), and (a') as one
+    `run()` over all N specs (slots refilled as episodes end);
 (b) a bare `mujoco.mj_step` loop on the same instrumented model (`build_robot`), from
     comparable states: the physics states (a) recorded, each restored with mj_setState and
     stepped SUBSTEPS times, on one model carrying each episode's trip geometry and dynamics
@@ -60,6 +60,7 @@ from falldata.sim.robot import SUBSTEPS, build_robot  # noqa: E402
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS  # noqa: E402
 from falldata.sim.simulator import FallSimulator  # noqa: E402
 from falldata.sim.executors import TaskGroups  # noqa: E402
+from falldata.generate import LOCKSTEP_ENVS  # noqa: E402
 
 PAPER_TRAJECTORIES = 81_920
 TARGET_RATIO = 0.85
@@ -253,7 +254,8 @@ def main(argv=None) -> int:
         return _child(out_dir, int(episodes), int(workers), int(seed), executor)
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=128, help="episodes per measurement (default 128)")
-    parser.add_argument("--envs", type=int, default=16, help="lockstep envs of the simulator (default 16)")
+    parser.add_argument("--envs", type=int, default=LOCKSTEP_ENVS,
+                        help=f"lockstep envs of the simulator (default {LOCKSTEP_ENVS}, generate's)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of (a), (a0) and (b') (default 3)")
     parser.add_argument("--skip-generate", action="store_true", help="skip (c)-(e), the dataset runs")
@@ -276,15 +278,16 @@ def main(argv=None) -> int:
     # alternating rounds (this machine's speed drifts by tens of percent within a minute), each
     # figure the best round's, and the target ratio also per round (its measurements adjacent).
     shard = config.episodes_per_shard
-    n_envs = min(args.envs, shard)
+    n_envs = args.envs
     per_task, per_shard = task_sizes(n, shard), [shard] * -(-n // shard)
+    before_envs = 16                                   # (a0): generate before tasks grouped shards
     best: dict[str, tuple[float, float]] = {}          # measure -> (wall, cpu) of its best round
     round_ratios = []                                   # CPU (a)/(b') per round
     results = None
     for _ in range(args.rounds):
         cpu_of = {}
-        for name, sizes in (("task", per_task), ("shard", per_shard)):
-            results, wall, cpu = simulate(robot, policy, config, specs, n_envs, sizes)
+        for name, sizes, envs in (("task", per_task, n_envs), ("shard", per_shard, before_envs)):
+            results, wall, cpu = simulate(robot, policy, config, specs, envs, sizes)
             cpu_of[name] = cpu
             if name not in best or cpu < best[name][1]:
                 best[name] = (wall, cpu)
@@ -302,7 +305,8 @@ def main(argv=None) -> int:
                  f"CPU {fmt_rate(a_cpu)}/s; {n} eps ({falls} falls), {steps:,} sim steps, {wall:.1f} s, "
                  f"{n / wall:.2f} eps/s, {n_envs} envs, run() sizes {per_task}; best of {args.rounds}"))
     rows.append(("(a0) FallSimulator, run() per shard", f"{fmt_rate(steps / best['shard'][0])} steps/s",
-                 f"CPU {fmt_rate(steps / best['shard'][1])}/s; {shard} eps per run(); "
+                 f"CPU {fmt_rate(steps / best['shard'][1])}/s; {before_envs} envs, {shard} eps per run() "
+                 "(generate before tasks grouped shards); "
                  f"(a) / (a0) CPU {best['shard'][1] / cpu:.2f}x"))
     _, wall2, cpu2 = simulate(robot, policy, config, specs, args.envs, None)
     rows.append(("(a') FallSimulator, one run(), refilled", f"{fmt_rate(steps / wall2)} steps/s",
