@@ -37,8 +37,9 @@ BACKENDS = ("cpu", "warp")
 WARP_WORLDS_GPU = 1024
 WARP_WORLDS_CPU = 16
 #: Lockstep envs of a worker's simulator: its per-step work (observation, peaks, the policy's ONNX
-#: call, the batch rollout's dispatch) is shared by the running envs, so more envs pay less each;
-#: 32 ran the simulator ~10% faster per env step than 16 (README, Engine, fifth pass).
+#: call, the batch rollout's dispatch) is shared by the running envs, so more envs pay less each
+#: (MuJoCo's share of the simulator's time: 0.69 with 16 envs, 0.73 with 32, 0.76 with 64;
+#: README, "Engine, fifth pass"). 32 keeps a task's 64 episodes refilling slots once.
 LOCKSTEP_ENVS = 32
 
 
