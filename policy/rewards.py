@@ -1,9 +1,9 @@
 """Damage-aware reward (paper: "Damage-Aware Reward"): one small function per term.
 
 r_total = r_impact + r_regulation, r_impact = w_c r_contact + w_j r_joint + w_e r_torque,
-plus two terms of falldata's own, r_peak_contact and r_peak_torque (the unweighted largest
-part force and joint torque, what eval-damage's f_contact and tau measure; see
-config.RewardWeights.peak_contact and .peak_torque for why).
+plus three terms of falldata's own: r_peak_contact and r_peak_torque (the unweighted largest
+part force and joint torque, what eval-damage's f_contact and tau measure) and r_protected_touch
+(how many protected parts touch, what N_illegal counts); see config.RewardWeights for why.
 Every term returns a penalty >= 0 per env; the (negative) weights are
 config.RewardWeights. Impact terms are measured after every 5 ms sim step from
 falldata.damage.metrics's per-step quantities and the control step keeps the largest of its 4
@@ -124,6 +124,11 @@ def r_peak_contact(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
     return (np.maximum(peak - spec.peak_force_threshold_n, 0.0) / spec.force_unit_n)[()]
 
 
+def r_protected_touch(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
+    """number of protected parts (head, hands) in contact, however light (not in the paper)."""
+    return (s.part_active & spec.parts.protected).sum(axis=-1).astype(np.float64)[()]
+
+
 def r_joint(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
     """sum over joints of [f_joint - f_thresh]_+ (kN)."""
     return (np.maximum(s.joint_reaction_n - spec.joint_force_threshold_n, 0.0).sum(axis=-1) / spec.force_unit_n)[()]
@@ -174,7 +179,7 @@ def r_action_rate(c: ControlSample, spec: RewardSpec) -> np.ndarray:
 
 IMPACT_TERMS: dict[str, Callable[[SubstepSample, RewardSpec], np.ndarray]] = {
     "contact": r_contact, "joint": r_joint, "torque": r_torque, "peak_contact": r_peak_contact,
-    "peak_torque": r_peak_torque,
+    "peak_torque": r_peak_torque, "protected_touch": r_protected_touch,
 }
 REGULATION_TERMS: dict[str, Callable[[ControlSample, RewardSpec], np.ndarray]] = {
     "joint_limit": r_joint_limit, "joint_vel": r_joint_vel, "joint_acc": r_joint_acc, "action_rate": r_action_rate,

@@ -28,7 +28,7 @@ from policy.observations import CRITIC_DIM
 from policy.randomization import restitution_to_damping_ratio
 from policy.rewards import (
     GRAVITY_M_S2, ControlSample, SubstepSample, measure_substep, r_action_rate, r_contact, r_joint,
-    r_joint_acc, r_joint_limit, r_joint_vel, r_peak_contact, r_peak_torque, r_torque, reward_spec,
+    r_joint_acc, r_joint_limit, r_joint_vel, r_peak_contact, r_peak_torque, r_protected_touch, r_torque, reward_spec,
 )
 from policy.scene import capsule_scene_with_floor_pairs, stage_robot
 from policy.vulnerability import contact_parts
@@ -141,6 +141,24 @@ def test_resting_bodies_cost_nothing_and_adjacent_contact_is_filtered(boxes):
     head_excess = 1000.0 * GRAVITY_M_S2 / 1000.0
     assert r_contact(s, spec) == pytest.approx(head_excess / 2 + 0.3 * head_excess, rel=0.03)
     assert not s.part_active[parts.names.index("shin")]          # shin-torso contact: adjacent, filtered
+
+
+def test_protected_touch_counts_the_protected_parts_in_contact_however_light(boxes):
+    model, _, parts, spec = boxes
+    assert dict(zip(parts.names, parts.protected)) == {"head": True, "shin": False, "crate": False}
+    data = mujoco.MjData(model)
+    for _ in range(500):                      # settled: the head (torso's geom) rests on the floor
+        mujoco.mj_step(model, data)
+    s = measure_substep(model, data, spec)
+    head = parts.names.index("head")
+    # Below the head's own weight r_contact sees nothing of a head alone on the floor; the touch term does.
+    light = np.where(np.arange(len(parts.names)) == head, 0.5 * 2 * GRAVITY_M_S2, s.part_force_n)
+    only_head = SubstepSample(light, np.arange(len(parts.names)) == head, s.joint_reaction_n, s.joint_torque_nm)
+    assert r_contact(only_head, spec) == 0.0
+    assert r_protected_touch(only_head, spec) == 1.0
+    both = np.stack([s.part_active, np.zeros_like(s.part_active)])
+    np.testing.assert_array_equal(r_protected_touch(SubstepSample(np.stack([light, light]), both, s.joint_reaction_n,
+                                                                  s.joint_torque_nm), spec), [1.0, 0.0])
 
 
 def test_impact_of_a_dropped_box_is_penalised(boxes):
@@ -431,7 +449,7 @@ def test_train_policy_cli_exports_the_gains_it_trained_with(capsule_robot, tmp_p
 
 def test_reward_terms_of_a_batch_are_each_envs_terms(boxes):
     """The env evaluates every term once for all envs: row k must be env k's penalty alone."""
-    from policy.rewards import impact_penalties, regulation_penalties
+    from policy.rewards import IMPACT_TERMS, impact_penalties, regulation_penalties
 
     _, _, parts, spec = boxes
     rng = np.random.default_rng(0)
@@ -442,7 +460,7 @@ def test_reward_terms_of_a_batch_are_each_envs_terms(boxes):
     s = SubstepSample(force, active, rng.uniform(0, 3000, (n, n_links)), rng.normal(0, 50, (n, n_joints)))
     c = ControlSample(*(rng.normal(size=(n, n_joints)) for _ in range(5)))
     batch_impact, batch_regulation = impact_penalties(s, spec), regulation_penalties(c, spec)
-    assert batch_impact.shape == (n, 5) and batch_impact[0, 0] == 0.0
+    assert batch_impact.shape == (n, len(IMPACT_TERMS)) and batch_impact[0, 0] == 0.0
     for k in range(n):
         one = SubstepSample(force[k], active[k], s.joint_reaction_n[k], s.joint_torque_nm[k])
         np.testing.assert_allclose(batch_impact[k], impact_penalties(one, spec), rtol=1e-12)
