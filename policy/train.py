@@ -29,15 +29,29 @@ from policy.parallel import ProcessFallEnv
 CURVE_DIR = "curve"
 
 
+def set_actor_trainable(actor: torch.nn.Module, trainable: bool) -> None:
+    """Freeze or free every actor parameter (MLP weights and the Gaussian std)."""
+    for parameter in actor.parameters():
+        parameter.requires_grad_(trainable)
+
+
+def actor_trainable(actor: torch.nn.Module) -> bool:
+    return all(p.requires_grad for p in actor.parameters())
+
+
 def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, resume: Path | None = None,
                  iterations: int = 100, num_envs: int = 64, seed: int = 0, env_config: EnvConfig | None = None,
                  ppo: PPOConfig = PPOConfig(), workers: int = 1, max_minutes: float | None = None,
-                 init_actor: Path | None = None) -> dict:
+                 init_actor: Path | None = None, critic_warmup_iterations: int = 0) -> dict:
     """Train (or continue) the protective policy; returns {"run_dir", "onnx", "checkpoint", ...}.
 
     One iteration = one 40-step episode of every env. `workers` > 1 steps the envs in that
     many processes (policy.parallel). `max_minutes` stops at the first checkpoint interval
     past that wall-clock budget (iterations is then an upper bound).
+    `critic_warmup_iterations`: for the run's first iterations only the critic learns (the actor's
+    weights and action std are frozen, so PPO's adaptive learning rate stays where it is), so
+    that a fresh critic's first, poor advantages (--init-actor) do not move the actor. Counted in
+    `iterations` and in the curve's env steps.
     """
     from rsl_rl.runners import OnPolicyRunner
 
@@ -47,6 +61,8 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
         raise FalldataError("iterations and num_envs must be >= 1")
     if resume is not None and init_actor is not None:
         raise FalldataError("give --resume (a checkpoint) or --init-actor (an ONNX actor), not both")
+    if not 0 <= critic_warmup_iterations < iterations:
+        raise FalldataError(f"critic warm-up must be 0 <= it < iterations ({iterations}), got {critic_warmup_iterations}")
     if init_actor is not None and not Path(init_actor).is_file():
         raise FalldataError(f"actor ONNX not found: {init_actor}")
     out_dir = Path(out_dir)
@@ -70,13 +86,20 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
         load_actor_onnx(runner.alg.get_policy(), Path(init_actor))
     info = {"stage": stage, "init_dir": str(init_dir) if init_dir else None, "resume": str(resume) if resume else None,
             "init_actor": str(init_actor) if init_actor else None,
-            "num_envs": num_envs, "seed": seed, "workers": workers, "env": asdict(config), "ppo": asdict(ppo)}
+            "num_envs": num_envs, "seed": seed, "workers": workers, "critic_warmup_iterations": critic_warmup_iterations,
+            "env": asdict(config), "ppo": asdict(ppo)}
     (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=str))
     start = time.time()
     done_iterations = 0
     chunk = max(1, min(iterations, ppo.save_interval))
+    actor = runner.alg.get_policy()
+    set_actor_trainable(actor, critic_warmup_iterations == 0)
     while done_iterations < iterations:      # rsl_rl's learn() in chunks: max_minutes, and one ONNX per chunk
         n = min(chunk, iterations - done_iterations)
+        if done_iterations < critic_warmup_iterations:
+            n = min(n, critic_warmup_iterations - done_iterations)
+        elif not actor_trainable(actor):
+            set_actor_trainable(actor, True)
         runner.learn(n)
         runner.current_learning_iteration += 1
         done_iterations += n

@@ -8,6 +8,7 @@ export under falldata.contracts.protective's contract, and one PPO update.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from dataclasses import replace
 
 import mujoco
@@ -19,6 +20,7 @@ from falldata.contracts.protective import PROTECTIVE_OBS_DIM
 from falldata.sim.pd import GainScale, nominal_gains
 from falldata.protect.controllers import OnnxController, default_joint_pos, joint_velocity_limits
 from falldata.damage.metrics import DamageLayout
+from falldata.errors import FalldataError
 from falldata.sim.columns import PHYSICS_STATE_SPEC
 from policy.config import EnvConfig, NoiseConfig, PPOConfig, RandomizationConfig, RewardConfig
 from policy.env import FallEnv, leg_and_waist_joints
@@ -632,3 +634,23 @@ def test_train_policy_cli_starts_from_an_onnx_actor_and_refuses_it_with_resume(t
     both = CliRunner().invoke(app, args + ["--out", str(tmp_path / "both"), "--init-actor", str(first / "policy.onnx"),
                                            "--resume", str(first / "final.pt")])
     assert both.exit_code != 0 and "not both" in both.output
+
+
+def test_critic_warmup_keeps_the_actor_fixed_then_trains_it(tmp_path):
+    import onnx
+
+    from policy.train import CURVE_DIR, train_policy
+
+    first = train_policy(tmp_path / "first", stage=1, iterations=1, num_envs=2, env_config=quiet_config())
+    w = lambda p: {i.name: onnx.numpy_helper.to_array(i) for i in onnx.load(str(p)).graph.initializer}  # noqa: E731
+    start = w(first["onnx"])
+    run = train_policy(tmp_path / "warm", stage=1, iterations=2, num_envs=2, env_config=quiet_config(),
+                       ppo=PPOConfig(save_interval=1), init_actor=Path(first["onnx"]), critic_warmup_iterations=1)
+    curve = sorted((Path(run["run_dir"]) / CURVE_DIR).glob("policy_*.onnx"))
+    assert len(curve) == 2
+    after_warmup, after_one_ppo_step = w(curve[0]), w(curve[1])
+    for name in ("mlp.0.weight", "mlp.6.weight"):
+        np.testing.assert_array_equal(after_warmup[name], start[name])       # only the critic learned
+    assert not np.array_equal(after_one_ppo_step["mlp.0.weight"], start["mlp.0.weight"])
+    with pytest.raises(FalldataError, match="warm-up"):
+        train_policy(tmp_path / "bad", stage=1, iterations=1, num_envs=2, critic_warmup_iterations=1)
