@@ -1,5 +1,6 @@
 # Shared by the protective-policy fine-tune scripts (tau_finetune.sh, tau_continue.sh,
-# kp_finetune.sh, std_finetune.sh, std_continue.sh, touch_finetune.sh): each sets DEFAULT_STEPS and sources this with its arguments (OUT_DIR [STEP...]).
+# kp_finetune.sh, std_finetune.sh, std_continue.sh, touch_finetune.sh): each sets DEFAULT_STEPS
+# and sources this with its arguments (OUT_DIR [STEP...]).
 set -euo pipefail
 OUT=${1:?usage: $0 OUT_DIR [STEP...]   steps: $DEFAULT_STEPS (default: all)}
 shift
