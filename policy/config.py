@@ -77,7 +77,7 @@ class RewardWeights:
     #: joint, sits on the 50 N*m waist (55-80% of peaks, README "Where the peaks are").
     #: 0 = off (the default; scripts/protective_policy.sh's tau step turns it on).
     peak_torque: float = 0.0
-    #: falldata's addition: per protected part (the map's "high" level: head, hands) in contact
+    #: falldata's addition: per protected part (the damage layout's: head, hands) in contact
     #: during the control step, whatever the force. eval-damage's N_illegal counts any touch,
     #: while r_contact only sees force beyond the part's own weight m_i g, and the head, a geom
     #: of the 7.8 kg torso link, gets the torso's 77 N: a head resting on the ground, or a

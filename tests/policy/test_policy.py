@@ -73,7 +73,7 @@ def boxes(tmp_path_factory):
     path = tmp_path_factory.mktemp("vmap") / "v.toml"
     path.write_text(VMAP)
     model = mujoco.MjModel.from_xml_string(BOXES)
-    layout = DamageLayout.from_model(model)
+    layout = DamageLayout.from_model(model, protected_geoms={"head": ["head"]})
     parts = contact_parts(model, layout, path)
     return model, layout, parts, reward_spec(layout, parts, RewardConfig(vulnerability_file=path))
 
