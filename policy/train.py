@@ -35,10 +35,6 @@ def set_actor_trainable(actor: torch.nn.Module, trainable: bool) -> None:
         parameter.requires_grad_(trainable)
 
 
-def actor_trainable(actor: torch.nn.Module) -> bool:
-    return all(p.requires_grad for p in actor.parameters())
-
-
 def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, resume: Path | None = None,
                  iterations: int = 100, num_envs: int = 64, seed: int = 0, env_config: EnvConfig | None = None,
                  ppo: PPOConfig = PPOConfig(), workers: int = 1, max_minutes: float | None = None,
@@ -92,14 +88,12 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
     start = time.time()
     done_iterations = 0
     chunk = max(1, min(iterations, ppo.save_interval))
-    actor = runner.alg.get_policy()
-    set_actor_trainable(actor, critic_warmup_iterations == 0)
     while done_iterations < iterations:      # rsl_rl's learn() in chunks: max_minutes, and one ONNX per chunk
         n = min(chunk, iterations - done_iterations)
-        if done_iterations < critic_warmup_iterations:
-            n = min(n, critic_warmup_iterations - done_iterations)
-        elif not actor_trainable(actor):
-            set_actor_trainable(actor, True)
+        warming_up = done_iterations < critic_warmup_iterations
+        if warming_up:
+            n = min(n, critic_warmup_iterations - done_iterations)      # the warm-up ends on a chunk boundary
+        set_actor_trainable(runner.alg.get_policy(), not warming_up)
         runner.learn(n)
         runner.current_learning_iteration += 1
         done_iterations += n

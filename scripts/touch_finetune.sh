@@ -15,8 +15,7 @@
 # seed-20261218 held-out set).
 #   - train: `train-policy --init-actor` the shipped actor (a fresh critic), std STD (default
 #     0.5), critic warm-up WARMUP iterations, the tau recipe's weights, protected_touch=TOUCH
-#     (default -1), no entropy bonus,
-#     seed 10, 128 envs on 2 workers, MINUTES (default 55);
+#     (default -1), no entropy bonus, seed 10, 128 envs on 2 workers, MINUTES (default 55);
 #   - select: every third save interval's actor (and the last) of runs/touch, with the shipped
 #     actor as the curve's first row, on the selection states against damping mode; the rule,
 #     fixed before the run, is tau_continue.sh's: scripts/pick_actor.py --illegal-gate --only-if-better;
