@@ -22,6 +22,25 @@ BATCH_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 SHARED_ASSET_FIELDS = ("hfield_data",)
 
 
+def state_subset_index(model: mujoco.MjModel, spec: int, subset: int) -> np.ndarray:
+    """Positions, in a state vector of `spec`, of the components of `subset` (within `spec`), so
+    that `state[..., index]` is mj_getState's `subset` vector: MuJoCo concatenates a state's
+    components in the order of their mjtState bits."""
+    spec, subset = int(spec), int(subset)
+    if subset & ~spec:
+        raise ValueError(f"state spec {subset} is not within {spec}")
+    index, offset = [], 0
+    for bit in range(int(mujoco.mjtState.mjNSTATE)):
+        component = 1 << bit
+        if not spec & component:
+            continue
+        size = mujoco.mj_stateSize(model, component)
+        if subset & component:
+            index.extend(range(offset, offset + size))
+        offset += size
+    return np.asarray(index, dtype=np.int64)
+
+
 def batch_fields(fields: Sequence[str]) -> tuple[str, ...]:
     """The fields of `fields` that a batch simulation can hold values of its own of."""
     return tuple(f for f in fields if f not in SHARED_ASSET_FIELDS)

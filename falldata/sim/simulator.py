@@ -42,7 +42,7 @@ from falldata.sim.factors import FACTOR_NAMES, EnvContext, FailureFactor, Propri
 from falldata.sim.falls import FallConfirmer, pelvis_tilt_rad
 from falldata.sim.columns import PHYSICS_STATE_SPEC, Feature, step_buffers
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy, build_observation
-from falldata.sim.batch import BATCH_STATE, batch_fields, rollout_recorded, steps_on_batch
+from falldata.sim.batch import BATCH_STATE, batch_fields, rollout_recorded, state_subset_index, steps_on_batch
 from falldata.sim.restore import MUTABLE_MODEL_FIELDS
 from falldata.sim.robot import SIM_DT_S, SUBSTEPS, RobotModel
 from falldata.sim.shared_model import SharedModel
@@ -201,7 +201,13 @@ class SimEnv:
         self._fields_stale = True                  # the shared model's values for this slot lag `_model`
         self._model_replaced = False               # `model` was set from outside: step on it directly
         self._edited_fields: set[str] = set()      # fields edited through `edit_model` since the last step
-        self.data = mujoco.MjData(self._model)
+        self._data = mujoco.MjData(self._model)
+        # Where the env's current state lives. After a step on MuJoCo's batch (BatchPhysics) it
+        # is in the batch simulation: `_resident` (the next batch step continues from it without
+        # loading MjData's state) and `_mirror` (the BatchPhysics that copies it into MjData when
+        # `data` is read: the same copy it used to make after every step, made only when needed).
+        self._resident = False
+        self._mirror: "BatchPhysics | None" = None
         self.pristine = {name: getattr(robot.model, name).copy() for name in MUTABLE_MODEL_FIELDS}
         self.buffers = {name: buf[slot] for name, buf in batch.buffers.items()}
         self.max_steps = max_steps
@@ -211,7 +217,7 @@ class SimEnv:
         self.nonfoot_found_adr = robot.body_contact_adr[self.nonfoot_rows, 0]
         self.nonfoot_force_adr = robot.body_contact_adr[self.nonfoot_rows, 1:4]   # [n, 3]
         # Live views of MjData (its arrays never move) and of this slot's substep rows.
-        d = self.data
+        d = self._data
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._sensordata, self._cfrc_int = d.sensordata, d.cfrc_int
         self._substep_rows = tuple((self.sensor_buf[s], self.cfrc_buf[s]) for s in range(SUBSTEPS))
@@ -222,6 +228,17 @@ class SimEnv:
         self.last_action = batch.last_action[slot]
         self.spec: EpisodeSpec | None = None
         self.done = False
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """This env's MjData, holding its current state (and the last substep's sensordata)."""
+        if self._mirror is not None:
+            self._mirror.mirror(self)
+        return self._data
+
+    def _state_changed(self) -> None:
+        """MjData's state was written (a reset, a factor, a serial step): it is the current one."""
+        self._resident = False
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -292,13 +309,15 @@ class SimEnv:
         self._fields_stale = True
         self.spec = spec
         _, self.rng = episode_rngs(spec.seed, spec.episode_index)
-        reset_pose(self.robot, model, self.data, default_joint_pos,
+        self._mirror = None                            # the last episode's state is dropped
+        self._state_changed()
+        reset_pose(self.robot, model, self._data, default_joint_pos,
                    self.config.episode.initial_height_m, spec.initial_yaw_rad)
         self.default_joint_pos = default_joint_pos
         self.batch.default_joint_pos[self.slot] = default_joint_pos
         self.command[:] = spec.command_at(0.0)
         self._command_varies = bool(np.isfinite(spec.command_period_s))
-        self.ctx = EnvContext(self.robot, model, self.data, self.rng, self.command)
+        self.ctx = EnvContext(self.robot, model, self._data, self.rng, self.command)
         self.factors = [(make_factor(d.name, self.config), d) for d in spec.factors]
         self.onset_done = {d.name: None for d in spec.factors}
         self._awaiting = list(self.factors)            # onset not yet applied, in spec order
@@ -344,6 +363,7 @@ class SimEnv:
         """
         if not self.event_due(self.time_s):
             return                                      # nothing to apply: no model or state touched
+        self.data                                       # the factors read and write ctx.data: current
         if self._shared is not None:
             # The factors edit the shared model holding this env's fields; what they changed is
             # kept as this env's values.
@@ -364,7 +384,8 @@ class SimEnv:
                 changed = self._fields_stale = True          # e.g. the slip's friction is restored
         if not self._watch_contact:
             if changed:
-                mujoco.mj_forward(self._model, self.data)
+                self._state_changed()
+                mujoco.mj_forward(self._model, self._data)
             return
         for factor, draw in list(self._awaiting):
             if t < draw.onset_s:
@@ -388,7 +409,8 @@ class SimEnv:
         if changed:
             self._fields_stale = True                   # a factor may have edited the model
             # A kick or new geometry changes the state: recompute derived quantities and sensors.
-            mujoco.mj_forward(self._model, self.data)
+            self._state_changed()
+            mujoco.mj_forward(self._model, self._data)
 
     def observe(self, phase: np.ndarray, out: np.ndarray) -> None:
         """Record the true state of this step and write the policy input into `out`."""
@@ -434,6 +456,7 @@ class SimEnv:
 
     def _queue_and_step(self, target: np.ndarray) -> None:
         """Queue `target` behind the active latency, then run the substeps, keeping sensors."""
+        self.data                                      # current state and ctrl in MjData
         self.substep_controls(target, self._controls, self._writes)
         self._run_substeps(self._controls, self._writes)
 
@@ -441,7 +464,8 @@ class SimEnv:
         """This control step's substeps on serial mj_step from `state` (BATCH_STATE, taken before
         it) with `controls` and `writes` (substep_controls'): what _queue_and_step does, for a
         step the batch engine cannot finish alone (a first contact's geom, a warning)."""
-        mujoco.mj_setState(self._model, self.data, state, BATCH_STATE)
+        self._mirror = None                            # the batch's end state is replaced
+        mujoco.mj_setState(self._model, self._data, state, BATCH_STATE)
         self._run_substeps(controls, writes)
 
     def _run_substeps(self, controls: np.ndarray, writes: np.ndarray) -> None:
@@ -450,6 +474,7 @@ class SimEnv:
         MuJoCo in between keeps its zeros, as it would), keeping each one's sensors and cfrc_int
         and opening a contact window at the first non-foot contact."""
         d, m = self.data, self._stepping_model()
+        self._state_changed()
         sensordata, cfrc_int, found = self._sensordata, self._cfrc_int, self.nonfoot_found_adr
         step, count_nonzero = mujoco.mj_step, np.count_nonzero
         sim_step, watch = self.sim_step, self._watch_contact
@@ -504,11 +529,12 @@ class SimEnv:
 
     def _update_fall(self) -> None:
         """Feed the open confirmation window with this control step's end state."""
-        d, sensor = self.data, self.sensor_buf
-        found = self.nonfoot_found_adr
-        in_contact = bool(np.count_nonzero(d.sensordata[found]))
+        # The step's end state from the batch's rows (MjData's, mirrored or not): qpos, and the
+        # last substep's sensordata.
+        qpos, sensor = self.batch.qpos[self.slot], self.sensor_buf
+        in_contact = bool(np.count_nonzero(sensor[-1, self.nonfoot_found_adr]))
         force_n = float(np.sqrt((sensor[:, self.nonfoot_force_adr] ** 2).sum(axis=2)).max())
-        verdict = self.falls.update(self.time_s, float(d.qpos[2]), pelvis_tilt_rad(d.qpos[3:7]), in_contact, force_n)
+        verdict = self.falls.update(self.time_s, float(qpos[2]), pelvis_tilt_rad(qpos[3:7]), in_contact, force_n)
         if verdict == "fall":
             fall = self.falls.fall
             self.impact_sim_step, self.impact_body, self.impact_geom = fall.sim_step, fall.body, fall.geom
@@ -574,11 +600,20 @@ def _observe_batch(envs: Sequence[SimEnv], sel, phase: np.ndarray, out: np.ndarr
     rows = (sel, steps) if isinstance(sel, np.ndarray) else (np.arange(len(envs)), steps)
     state = B["physics_state"]
     Q, V = batch.qpos, batch.qvel
+    in_batch, in_batch_steps, physics = [], [], None        # envs whose state is in a batch simulation
     for env, k in zip(envs, steps.tolist()):
         slot = env.slot
+        if env._mirror is not None:
+            # Its state rows (qpos, qvel) already hold the batch simulation's state.
+            in_batch.append(slot)
+            in_batch_steps.append(k)
+            physics = env._mirror
+            continue
         Q[slot] = env._qpos
         V[slot] = env._qvel
-        mujoco.mj_getState(env._model, env.data, state[slot, k], PHYSICS_STATE_SPEC)
+        mujoco.mj_getState(env._model, env._data, state[slot, k], PHYSICS_STATE_SPEC)
+    if in_batch:
+        state[in_batch, in_batch_steps] = physics.physics_state(in_batch)
     qpos, qvel = Q[sel], V[sel]
     quat = qpos[:, 3:7]
     roll_pitch_, gravity = roll_pitch_gravity(quat)
@@ -714,6 +749,20 @@ class BatchPhysics:
         self.nonfoot_found_adr = robot.body_contact_adr[_nonfoot_rows(robot), 0]    # as SimEnv's
         # Live views of the simulations' qpos / qvel / ctrl inside their state rows (`bind`).
         self.state_qpos, self.state_qvel, self.state_ctrl = (self.engine.bind(f) for f in ("qpos", "qvel", "ctrl"))
+        # The recorded physics state (PHYSICS_STATE_SPEC) within a simulation's BATCH_STATE row.
+        self.physics_index = state_subset_index(robot.model, BATCH_STATE, PHYSICS_STATE_SPEC)
+
+    def physics_state(self, slots) -> np.ndarray:
+        """[len(slots), PHYSICS_STATE_SPEC size]: the simulations' states, as mj_getState
+        of their mirrored MjData gives them."""
+        return self.engine.state[slots][:, self.physics_index]
+
+    def mirror(self, env: "SimEnv") -> None:
+        """Copy `env`'s simulation state, and its last substep's sensordata, into its MjData."""
+        k, data = env.slot, env._data
+        mujoco.mj_setState(env._model, data, self.engine.state[k], BATCH_STATE)
+        data.sensordata[:] = self.batch.sensor[k, -1]
+        env._mirror = None
 
     def step(self, envs: Sequence["SimEnv"], targets: np.ndarray) -> None:
         shared, engine, ctrl = self.shared, self.engine, self.ctrl
@@ -734,6 +783,8 @@ class BatchPhysics:
                 serial.append(row)
                 continue
             if env._delaying or env.pending:
+                if env._mirror is not None:
+                    env._ctrl[:] = self.state_ctrl[k]           # the ctrl it holds (MjData's lags)
                 env.substep_controls(targets[row], ctrl[k], self.writes[k])
             else:
                 # No latency: the target is every substep's ctrl, written before substep 0
@@ -741,10 +792,11 @@ class BatchPhysics:
                 # is the rollout's last control once the state is mirrored back).
                 direct.append(k)
                 direct_rows.append(row)
-            if k in self.stopped:
-                engine.reset([k], stage=mujoco.mjtStage.mjSTAGE_NONE)
-                self.stopped.discard(k)
-            mujoco.mj_getState(env._model, env.data, engine.state[k], BATCH_STATE)
+            if not env._resident:                               # its state is MjData's: load it
+                if k in self.stopped:
+                    engine.reset([k], stage=mujoco.mjtStage.mjSTAGE_NONE)
+                    self.stopped.discard(k)
+                mujoco.mj_getState(env._model, env._data, engine.state[k], BATCH_STATE)
             on.append(env)
         if direct:
             ctrl[direct] = targets[direct_rows][:, None, :]
@@ -762,7 +814,7 @@ class BatchPhysics:
         touched = sensor[slots][:, :, self.nonfoot_found_adr].any(axis=(1, 2)).tolist()
         mirrored = []                                           # rows whose MjData is the batch's state
         for row, env in enumerate(on):
-            k, data = env.slot, env.data
+            k = env.slot
             if warned[row]:
                 self.stopped.add(k)
             if warned[row] or (env._watch_contact and touched[row]):
@@ -770,11 +822,12 @@ class BatchPhysics:
                 self.batch.qpos[k], self.batch.qvel[k], self.batch.ctrl[k] = env._qpos, env._qvel, env._ctrl
                 continue
             env.sim_step += SUBSTEPS
+            env._resident = True
             if (env._ending or env._awaiting) and env.event_due_next_step():
-                engine.get_data(k, data)                        # derived fields too, for the factors
+                engine.get_data(k, env._data)                   # derived fields too, for the factors
+                env._mirror = None
             else:
-                mujoco.mj_setState(env._model, data, engine.state[k], BATCH_STATE)
-                data.sensordata[:] = sensor[k, -1]
+                env._mirror = self                              # MjData is copied when read
             mirrored.append(row)
         if mirrored:
             # The mirrored envs' qpos / qvel / ctrl, straight from the batch's state rows.

@@ -157,3 +157,32 @@ def test_batch_physics_gives_the_serial_steps_data():
     for specs in (first, second):
         delayed = ["system_delay" in {d.name for d in spec.factors} for spec in specs]
         assert any(delayed) and not all(delayed)
+
+
+def test_state_subset_index_picks_mj_getStates_subset_out_of_a_larger_state():
+    """The recorded physics state of a batch simulation is gathered from its BATCH_STATE row
+    (falldata.sim.batch.state_subset_index): the same numbers as mj_getState of that subset."""
+    from falldata.sim.batch import BATCH_STATE, state_subset_index
+    from falldata.sim.columns import PHYSICS_STATE_SPEC
+
+    model = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><freejoint/><geom size='.1'/></body>"
+        "<body pos='1 0 0'><joint name='hinge'/><geom size='.1'/></body></worldbody>"
+        "<actuator><motor joint='hinge'/></actuator></mujoco>")
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    data.qpos[:] = rng.normal(size=model.nq)
+    data.qvel[:] = rng.normal(size=model.nv)
+    data.ctrl[:] = rng.normal(size=model.nu)
+    data.qacc_warmstart[:] = rng.normal(size=model.nv)
+    data.time = 1.25
+    data.xfrc_applied[:] = rng.normal(size=data.xfrc_applied.shape)
+    full = np.zeros(mujoco.mj_stateSize(model, BATCH_STATE))
+    mujoco.mj_getState(model, data, full, BATCH_STATE)
+    subset = np.zeros(mujoco.mj_stateSize(model, PHYSICS_STATE_SPEC))
+    mujoco.mj_getState(model, data, subset, PHYSICS_STATE_SPEC)
+    index = state_subset_index(model, BATCH_STATE, PHYSICS_STATE_SPEC)
+    np.testing.assert_array_equal(full[index], subset)
+    assert len(index) < len(full)                    # the applied forces are left out
+    with pytest.raises(ValueError):
+        state_subset_index(model, PHYSICS_STATE_SPEC, BATCH_STATE)
