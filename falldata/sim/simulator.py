@@ -632,17 +632,21 @@ def _observe_batch(envs: Sequence[SimEnv], sel, phase: np.ndarray, out: np.ndarr
     B["privileged.root_lin_vel"][rows] = qvel[:, 0:3]
     B["command"][rows] = command
     B["factor_active"][rows] = batch.factor_active[sel]
-    # What the policy sees: the true state, corrupted by active factors (rows are copies of Q/V).
+    # What the policy sees: the true state, corrupted by active factors, each kind of factor for
+    # all its envs in one call (FailureFactor.corrupt_batch).
+    corrupting: dict[type, list] = {}
     for row, env in enumerate(envs):
-        if env._corrupting:
-            seen = Proprioception(
-                base_ang_vel=base_ang_vel[row].copy(), projected_gravity=gravity[row].copy(),
-                joint_pos=joint_pos[row].copy(), joint_vel=joint_vel[row].copy(),
-            )
-            for factor, draw in env._corrupting:
-                factor.corrupt_proprioception(env.ctx, draw.params, seen)
-            base_ang_vel[row], gravity[row] = seen.base_ang_vel, seen.projected_gravity
-            joint_pos[row], joint_vel[row] = seen.joint_pos, seen.joint_vel
+        for factor, draw in env._corrupting:
+            corrupting.setdefault(type(factor), []).append((row, factor, env.ctx, draw.params))
+    if corrupting:          # copies: with every slot running these are views of the batch's Q / V
+        base_ang_vel, joint_pos, joint_vel = base_ang_vel.copy(), joint_pos.copy(), joint_vel.copy()
+    for kind, members in corrupting.items():
+        at, factors, ctxs, params = (list(column) for column in zip(*members))     # `at`: rows of envs
+        seen = Proprioception(base_ang_vel=base_ang_vel[at], projected_gravity=gravity[at],
+                              joint_pos=joint_pos[at], joint_vel=joint_vel[at])
+        kind.corrupt_batch(factors, ctxs, params, seen)
+        base_ang_vel[at], gravity[at] = seen.base_ang_vel, seen.projected_gravity
+        joint_pos[at], joint_vel[at] = seen.joint_pos, seen.joint_vel
     build_observation(out, batch.last_action[sel], base_ang_vel, command, phase,
                       joint_pos - batch.default_joint_pos[sel], joint_vel, gravity)
     B["observation.policy_input"][rows] = out

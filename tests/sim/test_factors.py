@@ -682,6 +682,40 @@ def test_sensor_noise_is_bounded_uniform_at_scale_times_training_level(robot, de
     assert np.abs(clean["joint_vel"]).max() > 0.5
 
 
+@pytest.mark.unit
+def test_sensor_noise_of_a_batch_of_envs_is_each_envs_noise_alone(robot, default_q, helpers):
+    """The simulator corrupts all noisy envs in one call (SensorNoise.corrupt_batch): each row
+    gets, to the bit, what the env gets alone, from its own RNG (with and without a tilt bias),
+    and the true rows are left as they were."""
+    model, data = helpers.standing(robot, default_q)
+    rng = np.random.default_rng(3)
+    params = [_noise_params(2.5, 0.05, 0.01, tilt_bias=0.02, tilt_axis=0.7), _noise_params(9.0),
+              _noise_params(4.0, 0.1, 0.0, tilt_bias=0.03, tilt_axis=-2.1)]
+    true = [Proprioception(rng.normal(size=3), rng.normal(size=3), default_q + rng.normal(0, 0.1, 29),
+                           rng.normal(0, 1, 29)) for _ in params]
+    names = ("base_ang_vel", "projected_gravity", "joint_pos", "joint_vel")
+    alone = []
+    for seed, (p, t) in enumerate(zip(params, true)):
+        ctx, factor = helpers.context(robot, model, data, seed=seed), SensorNoise()
+        steps = []
+        for _ in range(3):                                       # three control steps
+            seen = Proprioception(*(getattr(t, n).copy() for n in names))
+            factor.corrupt_proprioception(ctx, p, seen)
+            steps.append(seen)
+        alone.append(steps)
+    ctxs = [helpers.context(robot, model, data, seed=seed) for seed in range(len(params))]
+    factors = [SensorNoise() for _ in params]
+    stacked = {n: np.stack([getattr(t, n) for t in true]) for n in names}
+    for step in range(3):
+        seen = Proprioception(**{n: v.copy() for n, v in stacked.items()})
+        SensorNoise.corrupt_batch(factors, ctxs, params, seen)
+        for row in range(len(params)):
+            for n in names:
+                np.testing.assert_array_equal(getattr(seen, n)[row], getattr(alone[row][step], n), err_msg=n)
+    for n, v in stacked.items():
+        np.testing.assert_array_equal(v, np.stack([getattr(t, n) for t in true]))
+
+
 @pytest.mark.parametrize("axis", [0.0, 1.9])
 def test_imu_tilt_bias_rotates_gravity_by_a_constant_angle(robot, default_q, helpers, axis):
     model, data = helpers.standing(robot, default_q)

@@ -22,7 +22,8 @@ from falldata.sim.robot import RobotModel
 
 @dataclass
 class Proprioception:
-    """What the policy observes before scaling, for one env. Units: rad, rad/s, unit vector."""
+    """What the policy observes before scaling, for one env (or [n, ...] rows of envs, see
+    FailureFactor.corrupt_batch). Units: rad, rad/s, unit vector."""
 
     base_ang_vel: np.ndarray       # [3] pelvis frame, rad/s
     projected_gravity: np.ndarray  # [3] gravity direction in pelvis frame
@@ -73,6 +74,22 @@ class FailureFactor:
 
     def corrupt_proprioception(self, ctx: EnvContext, params: dict[str, Any], proprio: Proprioception) -> None:
         """Modify `proprio` in place, every control step while active."""
+
+    @classmethod
+    def corrupt_batch(cls, factors: list["FailureFactor"], ctxs: list[EnvContext], params: list[dict[str, Any]],
+                      proprio: Proprioception) -> None:
+        """`corrupt_proprioception` for several envs at once: row i of `proprio`'s [n, ...] arrays
+        is env i, corrupted by `factors[i]` (an instance of this class) with `ctxs[i]`, `params[i]`.
+        By default one env at a time; a factor that corrupts every step may do it in one pass
+        (SensorNoise), giving each env the numbers it gets alone."""
+        for row, (factor, ctx, draw) in enumerate(zip(factors, ctxs, params)):
+            seen = Proprioception(
+                base_ang_vel=proprio.base_ang_vel[row].copy(), projected_gravity=proprio.projected_gravity[row].copy(),
+                joint_pos=proprio.joint_pos[row].copy(), joint_vel=proprio.joint_vel[row].copy(),
+            )
+            factor.corrupt_proprioception(ctx, draw, seen)
+            proprio.base_ang_vel[row], proprio.projected_gravity[row] = seen.base_ang_vel, seen.projected_gravity
+            proprio.joint_pos[row], proprio.joint_vel[row] = seen.joint_pos, seen.joint_vel
 
     def action_latency_s(self, params: dict[str, Any]) -> float:
         """Observation-to-action latency while active, in seconds."""

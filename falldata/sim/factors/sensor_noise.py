@@ -36,15 +36,22 @@ class SensorNoiseConfig:
     imu_tilt_bias_rad: tuple[float, float] = (0.0, 0.03)        # constant tilt of projected gravity
 
 
-def tilt_gravity(gravity: np.ndarray, bias_rad: float, axis_direction_rad: float) -> np.ndarray:
-    """`gravity` rotated by `bias_rad` about the horizontal axis at `axis_direction_rad` (Rodrigues)."""
-    axis = np.array([np.cos(axis_direction_rad), np.sin(axis_direction_rad), 0.0])
-    c, s = np.cos(bias_rad), np.sin(bias_rad)
-    # axis x gravity written out: np.cross's own operations, without its ~0.2 ms of axis handling
-    # (this runs every control step of every noisy episode).
-    (a0, a1, a2), (b0, b1, b2) = axis, gravity
-    cross = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
-    return gravity * c + cross * s + axis * (axis @ gravity) * (1.0 - c)
+def tilt_gravity(gravity: np.ndarray, bias_rad, axis) -> np.ndarray:
+    """`gravity` [3] or [n, 3] rotated by `bias_rad` (scalar or [n]) about a horizontal axis
+    (Rodrigues): `axis` is its direction in rad, or its unit vectors [n, 3] (z = 0)."""
+    gravity = np.asarray(gravity, dtype=np.float64)
+    if np.ndim(axis) == 0:
+        axis = np.array([np.cos(axis), np.sin(axis), 0.0])
+    g, a = np.atleast_2d(gravity), np.atleast_2d(axis)
+    bias = np.asarray(bias_rad, dtype=np.float64).reshape(-1, 1)
+    c, s = np.cos(bias), np.sin(bias)
+    # axis x gravity and axis . gravity written out: np.cross's and np.dot's own operations in
+    # their order, for all rows at once (this runs every control step of every noisy episode).
+    (a0, a1, a2), (b0, b1, b2) = a.T, g.T
+    cross = np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+    dot = (a0 * b0 + a1 * b1 + a2 * b2)[:, None]
+    out = g * c + cross * s + a * dot * (1.0 - c)
+    return out[0] if gravity.ndim == 1 else out
 
 
 class SensorNoise(FailureFactor):
@@ -66,16 +73,49 @@ class SensorNoise(FailureFactor):
         }
 
     def corrupt_proprioception(self, ctx: EnvContext, params, proprio: Proprioception) -> None:
-        k, base, rng = params["scale"], params["training_noise"], ctx.rng
-        joint_pos_hw = k * base.get("dof_pos", 0.0)
-        joint_vel_hw = k * base.get("dof_vel", 0.0)
+        one = Proprioception(*(np.asarray(getattr(proprio, name))[None] for name in
+                               ("base_ang_vel", "projected_gravity", "joint_pos", "joint_vel")))
+        self.corrupt_batch([self], [ctx], [params], one)
+        proprio.base_ang_vel, proprio.projected_gravity = one.base_ang_vel[0], one.projected_gravity[0]
+        proprio.joint_pos, proprio.joint_vel = one.joint_pos[0], one.joint_vel[0]
+
+    def _episode_terms(self, params, n_joints: int) -> tuple[np.ndarray, float, float, float]:
+        """(half-widths [2 J + 6] of the per-step draw: joint pos, joint vel, ang vel, gravity;
+        cos and sin of the tilt axis's direction; the tilt bias, rad): fixed for the episode, so
+        kept (a factor instance serves one episode)."""
+        cached = getattr(self, "_terms", None)
+        if cached is not None and cached[0] is params and cached[1] == n_joints:
+            return cached[2]
+        k, base = params["scale"], params["training_noise"]
         # Draws recorded before the IMU terms existed (and hand-written ones) may lack them: 0 = off.
         ang_vel_hw = k * base.get("base_ang_vel", 0.0) + params.get("imu_ang_vel_noise_rad_s", 0.0)
         gravity_hw = k * base.get("projected_gravity", 0.0) + params.get("imu_gravity_noise", 0.0)
-        proprio.joint_pos = proprio.joint_pos + rng.uniform(-1, 1, proprio.joint_pos.shape) * joint_pos_hw
-        proprio.joint_vel = proprio.joint_vel + rng.uniform(-1, 1, proprio.joint_vel.shape) * joint_vel_hw
-        proprio.base_ang_vel = proprio.base_ang_vel + rng.uniform(-1, 1, 3) * ang_vel_hw
+        half_widths = np.concatenate([np.full(n_joints, k * base.get("dof_pos", 0.0)),
+                                      np.full(n_joints, k * base.get("dof_vel", 0.0)),
+                                      np.full(3, ang_vel_hw), np.full(3, gravity_hw)])
+        direction = params.get("imu_tilt_axis_rad", 0.0)
+        terms = (half_widths, float(np.cos(direction)), float(np.sin(direction)), params.get("imu_tilt_bias_rad", 0.0))
+        self._terms = (params, n_joints, terms)
+        return terms
+
+    @classmethod
+    def corrupt_batch(cls, factors, ctxs, params, proprio: Proprioception) -> None:
+        """Per env and step one uniform draw from its own RNG for all its terms (joint pos, joint
+        vel, angular velocity, gravity: the numbers of one draw per term in that order), the
+        gravity tilted by the episode's bias before its noise; the arithmetic for all envs at once."""
+        n_joints = proprio.joint_pos.shape[-1]
+        terms = [factor._episode_terms(draw, n_joints) for factor, draw in zip(factors, params)]
+        half_widths = np.stack([t[0] for t in terms])                        # [n, 2 J + 6]
+        noise = np.stack([ctx.rng.uniform(-1, 1, half_widths.shape[1]) for ctx in ctxs]) * half_widths
+        j, g = n_joints, 2 * n_joints + 3
+        proprio.joint_pos = proprio.joint_pos + noise[:, :j]
+        proprio.joint_vel = proprio.joint_vel + noise[:, j:2 * j]
+        proprio.base_ang_vel = proprio.base_ang_vel + noise[:, 2 * j:g]
         gravity = proprio.projected_gravity
-        if params.get("imu_tilt_bias_rad", 0.0):
-            gravity = tilt_gravity(gravity, params["imu_tilt_bias_rad"], params["imu_tilt_axis_rad"])
-        proprio.projected_gravity = gravity + rng.uniform(-1, 1, 3) * gravity_hw
+        tilted = [row for row, t in enumerate(terms) if t[3]]
+        if tilted:
+            gravity = np.array(gravity, dtype=np.float64)
+            axis = np.array([[terms[row][1], terms[row][2], 0.0] for row in tilted])
+            bias = np.array([terms[row][3] for row in tilted])
+            gravity[tilted] = tilt_gravity(gravity[tilted], bias, axis)
+        proprio.projected_gravity = gravity + noise[:, g:]
