@@ -297,3 +297,47 @@ def test_progress_bar_counts_one_thing_and_rates_another():
         advance(3)
     with counter("eval", 4, False) as advance:
         advance(3)
+
+
+def test_manifest_saves_are_spaced_out_and_a_killed_run_still_resumes(tmp_path, monkeypatch):
+    """The manifests are not rewritten after every shard once a dataset has many
+    (writer.MANIFEST_SAVE_FRACTION, here 2 for 6 shards): fewer saves than shards, every shard
+    listed at the end, and a run killed with stored shards missing from the manifest (no close)
+    resumes to the uninterrupted run's data."""
+    from falldata.dataset import writer as W
+    from falldata.dataset.layout import MANIFEST_PATH, shard_files
+    from falldata.dataset.storage import Storage
+
+    monkeypatch.setattr(W, "MANIFEST_SAVE_FRACTION", 2)
+    saves = []
+    write_json = Storage.write_json
+
+    def counting(self, relative, payload):
+        if relative == MANIFEST_PATH:
+            saves.append(len(payload["shards"]))
+        return write_json(self, relative, payload)
+
+    monkeypatch.setattr(Storage, "write_json", counting)
+    whole = tmp_path / "whole"
+    generate_dataset(whole, episodes=12, seed=4, workers=1, episodes_per_shard=SHARD, progress=False)
+    assert saves == [0, 1, 2, 3, 5, 6]                 # open, then shards 1-3, 5, and 6 at the end
+    assert len(open_dataset(whole).shards) == 6
+
+    # Killed after its 4th shard was stored: the manifest lists 3 (the 4th is on disk, unlisted).
+    killed, add = tmp_path / "killed", W.DatasetWriter.add
+
+    def add_then_die(self, shard_index, results):
+        add(self, shard_index, results)
+        if len(self.shards) == 4:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(W.DatasetWriter, "add", add_then_die)
+    monkeypatch.setattr(W.DatasetWriter, "_save_unsaved", lambda self: None)   # as under SIGKILL
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(killed, episodes=12, seed=4, workers=1, episodes_per_shard=SHARD, progress=False)
+    assert len(json.loads((killed / MANIFEST_PATH).read_text())["shards"]) == 3
+    assert (killed / shard_files(3)["data"]).exists()
+    monkeypatch.undo()
+    generate_dataset(killed, episodes=12, seed=4, workers=1, episodes_per_shard=SHARD, progress=False)
+    assert _frames(killed).equals(_frames(whole))
+    assert open_dataset(killed).episodes().equals(open_dataset(whole).episodes())

@@ -196,6 +196,13 @@ def _to_stderr(message: str) -> None:
 
 #: Manifest fields a re-simulated shard must reproduce for the shards after it to stay valid.
 _SHAPE_KEYS = ("shard_index", "first_episode", "episodes", "frames", "first_index")
+#: The manifests (which list every shard) are saved after every new shard while the dataset has
+#: fewer than this many, then after every len(shards) // MANIFEST_SAVE_FRACTION new shards, and
+#: always at `close` and `finalize`: saving after every shard rewrote O(shards^2) bytes over a
+#: run (2.7 MB per save at 5,120 shards, paper scale), while a run killed without `close` now
+#: loses at most 1/64 of its shards from the manifest (their files are deleted and regenerated
+#: identically on resume, see _resume).
+MANIFEST_SAVE_FRACTION = 64
 
 
 class DatasetWriter:
@@ -224,6 +231,7 @@ class DatasetWriter:
         self.resimulated_episodes = 0
         self._pending: dict[int, list] = {}     # simulated shards waiting for their predecessors
         self._key, self._target = "episodes", None
+        self._saved_shards = 0                  # len(shards) at the last save of the manifests
 
     # -- create / resume -----------------------------------------------------------------------
     def open(self, key: str = "episodes", target: int | None = None) -> None:
@@ -249,6 +257,7 @@ class DatasetWriter:
             self.save()
         else:
             self._check_info()
+            self._saved_shards = len(self.shards)       # the manifest lists these
 
     def _read_manifest(self) -> dict | None:
         storage = self.storage
@@ -365,7 +374,8 @@ class DatasetWriter:
             payloads, entry = self._encode(index, self._pending.pop(index), first_index)
             self._store(index, payloads)
             self.shards.append(entry)
-            self.save()
+            if len(self.shards) - self._saved_shards >= max(1, len(self.shards) // MANIFEST_SAVE_FRACTION):
+                self.save()
 
     def _repair(self, shard_index: int, results: list) -> None:
         recorded = self.repairs[shard_index]
@@ -402,15 +412,26 @@ class DatasetWriter:
         self.storage.write_json(INFO_PATH, info_json(self.features, self.shards, self.config.record))
         manifest = falldata_json(self.config, self.policy, self.robot, self.shards, self.features)
         self.storage.write_json(MANIFEST_PATH, {**manifest, **self.manifest_extra})
+        self._saved_shards = len(self.shards)
+
+    def _save_unsaved(self) -> None:
+        if self._saved_shards != len(self.shards):
+            self.save()
 
     def finalize(self) -> None:
-        """meta/stats.json (the manifests are saved with every shard); refused while a damaged
-        shard has not been re-simulated."""
+        """The manifests and meta/stats.json; refused while a damaged shard has not been re-simulated."""
+        self._save_unsaved()
         if self.repairs:
             raise FalldataError(f"{self.storage.display}: damaged shards {sorted(self.repairs)} were not "
                                 "re-simulated; the dataset is incomplete (run the same command again)")
         self.storage.write_json(STATS_PATH, aggregate_stats(self.storage, self.shards))
 
     def close(self) -> None:
-        """Remove leftovers of interrupted writes (also after a failed run)."""
+        """Save the manifests for every shard stored and remove leftovers of interrupted writes
+        (also after a failed run)."""
+        try:
+            self._save_unsaved()
+        except (FalldataError, OSError) as exc:        # the failure being handled may be the storage's
+            self.log(f"could not save the manifests at close ({exc}); a resumed run re-simulates "
+                     f"shards {self._saved_shards}..{len(self.shards) - 1}")
         self.storage.remove_temp_files()
