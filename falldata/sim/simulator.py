@@ -28,6 +28,7 @@ copy per env, with one model's memory in the CPU caches.
 from __future__ import annotations
 
 import copy
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Protocol, Sequence
@@ -228,6 +229,7 @@ class SimEnv:
         self.last_action = batch.last_action[slot]
         self.spec: EpisodeSpec | None = None
         self.done = False
+        self._next_event_s = math.inf              # see _reschedule
 
     @property
     def data(self) -> mujoco.MjData:
@@ -341,6 +343,7 @@ class SimEnv:
         self._recovered_at_s = max(onsets) + ep.slip_wait_s * any(
             d.name == "foot_slip" for d in spec.factors) + ep.recovery_window_s
         self.done = False
+        self._reschedule()
 
     @property
     def time_s(self) -> float:
@@ -349,10 +352,13 @@ class SimEnv:
     def active_factors(self):
         return [(f, d) for f, d in self.factors if self.onset_done[d.name] is not None]
 
-    @property
-    def has_factor_events(self) -> bool:
-        """Whether a factor's onset or end is still to come."""
-        return bool(self._awaiting or self._ending)
+    def _reschedule(self) -> None:
+        """`_next_event_s`: the earliest time at which apply_onsets has work (see event_due), inf
+        if none; recomputed whenever the factors' schedule or the contact watch changes, so that
+        the per-step test is one comparison."""
+        ends = [end_s for end_s, _, _ in self._ending]
+        onsets = [draw.onset_s for _, draw in self._awaiting] if self._watch_contact else []
+        self._next_event_s = min(ends + onsets, default=math.inf)
 
     # -- per control step ----------------------------------------------------------------
     def apply_onsets(self) -> None:
@@ -376,6 +382,12 @@ class SimEnv:
         self._apply_onsets()
 
     def _apply_onsets(self) -> None:
+        try:
+            self._apply_due()
+        finally:
+            self._reschedule()
+
+    def _apply_due(self) -> None:
         t, changed = self.time_s, False
         for end_s, factor, draw in list(self._ending):
             if t >= end_s - 1e-9:
@@ -495,10 +507,7 @@ class SimEnv:
         """Whether apply_onsets at `time_s` has work (and reads this env's data): a timed factor
         ends, or an onset is due (or waits for its factor to be ready) while no contact window
         is open. Conservative by 1e-9 s, _apply_onsets' tolerance on ends."""
-        t = time_s + 1e-9
-        if any(t >= end_s for end_s, _, _ in self._ending):
-            return True
-        return self._watch_contact and any(t >= draw.onset_s for _, draw in self._awaiting)
+        return time_s + 1e-9 >= self._next_event_s
 
     def event_due_next_step(self) -> bool:
         """Whether the next control step's apply_onsets will read this env's data."""
@@ -515,6 +524,7 @@ class SimEnv:
         geom = self._ground_geom_of(int(robot.body_ids[row]), contact_pairs)
         self.falls.open(self.sim_step, SIM_DT_S, robot.body_names[row], geom)
         self._watch_contact = False
+        self._reschedule()
 
     def _ground_geom_of(self, body_id: int, contact_pairs=None) -> str | None:
         """Name of the first geom of `body_id` in contact with a world geom now (None if none)."""
@@ -540,6 +550,7 @@ class SimEnv:
             self.impact_sim_step, self.impact_body, self.impact_geom = fall.sim_step, fall.body, fall.geom
         elif verdict == "recovered":
             self._watch_contact = True
+            self._reschedule()
 
     def _finish_step(self, finite: bool) -> None:
         """Advance to the next control step: command, end of episode (`finite`: qpos/qvel are)."""
@@ -827,7 +838,7 @@ class BatchPhysics:
                 continue
             env.sim_step += SUBSTEPS
             env._resident = True
-            if (env._ending or env._awaiting) and env.event_due_next_step():
+            if env.event_due_next_step():
                 engine.get_data(k, env._data)                   # derived fields too, for the factors
                 env._mirror = None
             else:
@@ -922,7 +933,7 @@ class FallSimulator:
                 sel = slice(None) if slots == all_slots else np.array(slots)
                 obs = self.obs if slots == all_slots else np.zeros((len(slots), OBS_DIM), dtype=np.float32)
             for env in envs:
-                if env.has_factor_events:
+                if env.event_due(env.step * CONTROL_DT_S):
                     env.apply_onsets()
             _observe_batch(envs, sel, self.phase.phase[sel], obs)
             if obs is not self.obs:

@@ -89,14 +89,8 @@ class WarpSimEnv(SimEnv):
         self.shared.load_from(self.slot, self._model)
         self.owner.mark_dirty(self)
 
-    def _event_due(self) -> bool:
-        t = self.time_s + 1e-9
-        if any(t >= end_s for end_s, _, _ in self._ending):
-            return True
-        return self._watch_contact and any(t >= draw.onset_s for _, draw in self._awaiting)
-
     def apply_onsets(self) -> None:
-        if not self._event_due():
+        if not self.event_due(self.time_s):
             return                                     # SimEnv.apply_onsets would change nothing
         model, data = self.shared.use(self.slot), self.data
         sensordata = data.sensordata.copy()            # the world's last substep, as on the CPU path
