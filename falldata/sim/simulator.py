@@ -369,7 +369,12 @@ class SimEnv:
         """
         if not self.event_due(self.time_s):
             return                                      # nothing to apply: no model or state touched
-        self.data                                       # the factors read and write ctx.data: current
+        if self._mirror is not None:
+            # The factors read and write ctx.data, derived fields too (a slip's Jacobian): the
+            # simulation's whole MjData, as serial mj_step leaves it. (BatchPhysics copies it
+            # when the event is foreseen a step ahead; this is the case it is not: a contact
+            # window that closed at the end of the last step lets a waiting onset through.)
+            self._mirror.mirror(self, whole=True)
         if self._shared is not None:
             # The factors edit the shared model holding this env's fields; what they changed is
             # kept as this env's values.
@@ -644,7 +649,9 @@ def _observe_batch(envs: Sequence[SimEnv], sel, phase: np.ndarray, out: np.ndarr
     B["command"][rows] = command
     B["factor_active"][rows] = batch.factor_active[sel]
     # What the policy sees: the true state, corrupted by active factors, each kind of factor for
-    # all its envs in one call (FailureFactor.corrupt_batch).
+    # all its envs in one call (FailureFactor.corrupt_batch). (With two corrupting kinds, an env
+    # would get them in the order of the kinds' first appearance here, not its own onset order:
+    # only sensor_noise corrupts today.)
     corrupting: dict[type, list] = {}
     for row, env in enumerate(envs):
         for factor, draw in env._corrupting:
@@ -772,11 +779,15 @@ class BatchPhysics:
         of their mirrored MjData gives them."""
         return self.engine.state[slots][:, self.physics_index]
 
-    def mirror(self, env: "SimEnv") -> None:
-        """Copy `env`'s simulation state, and its last substep's sensordata, into its MjData."""
+    def mirror(self, env: "SimEnv", whole: bool = False) -> None:
+        """Copy `env`'s simulation state, and its last substep's sensordata, into its MjData;
+        `whole`: the simulation's whole MjData, derived fields too (get_data)."""
         k, data = env.slot, env._data
-        mujoco.mj_setState(env._model, data, self.engine.state[k], BATCH_STATE)
-        data.sensordata[:] = self.batch.sensor[k, -1]
+        if whole:
+            self.engine.get_data(k, data)
+        else:
+            mujoco.mj_setState(env._model, data, self.engine.state[k], BATCH_STATE)
+            data.sensordata[:] = self.batch.sensor[k, -1]
         env._mirror = None
 
     def step(self, envs: Sequence["SimEnv"], targets: np.ndarray) -> None:
@@ -839,8 +850,7 @@ class BatchPhysics:
             env.sim_step += SUBSTEPS
             env._resident = True
             if env.event_due_next_step():
-                engine.get_data(k, env._data)                   # derived fields too, for the factors
-                env._mirror = None
+                self.mirror(env, whole=True)                    # derived fields too, for the factors
             else:
                 env._mirror = self                              # MjData is copied when read
             mirrored.append(row)

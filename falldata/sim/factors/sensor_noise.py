@@ -79,23 +79,23 @@ class SensorNoise(FailureFactor):
         proprio.base_ang_vel, proprio.projected_gravity = one.base_ang_vel[0], one.projected_gravity[0]
         proprio.joint_pos, proprio.joint_vel = one.joint_pos[0], one.joint_vel[0]
 
-    def _episode_terms(self, params, n_joints: int) -> tuple[np.ndarray, float, float, float]:
-        """(half-widths [2 J + 6] of the per-step draw: joint pos, joint vel, ang vel, gravity;
+    def _episode_terms(self, params, n_pos: int, n_vel: int) -> tuple[np.ndarray, float, float, float]:
+        """(half-widths [n_pos + n_vel + 6] of the per-step draw: joint pos, joint vel, ang vel, gravity;
         cos and sin of the tilt axis's direction; the tilt bias, rad): fixed for the episode, so
         kept (a factor instance serves one episode)."""
         cached = getattr(self, "_terms", None)
-        if cached is not None and cached[0] is params and cached[1] == n_joints:
+        if cached is not None and cached[0] is params and cached[1] == (n_pos, n_vel):
             return cached[2]
         k, base = params["scale"], params["training_noise"]
         # Draws recorded before the IMU terms existed (and hand-written ones) may lack them: 0 = off.
         ang_vel_hw = k * base.get("base_ang_vel", 0.0) + params.get("imu_ang_vel_noise_rad_s", 0.0)
         gravity_hw = k * base.get("projected_gravity", 0.0) + params.get("imu_gravity_noise", 0.0)
-        half_widths = np.concatenate([np.full(n_joints, k * base.get("dof_pos", 0.0)),
-                                      np.full(n_joints, k * base.get("dof_vel", 0.0)),
+        half_widths = np.concatenate([np.full(n_pos, k * base.get("dof_pos", 0.0)),
+                                      np.full(n_vel, k * base.get("dof_vel", 0.0)),
                                       np.full(3, ang_vel_hw), np.full(3, gravity_hw)])
         direction = params.get("imu_tilt_axis_rad", 0.0)
         terms = (half_widths, float(np.cos(direction)), float(np.sin(direction)), params.get("imu_tilt_bias_rad", 0.0))
-        self._terms = (params, n_joints, terms)
+        self._terms = (params, (n_pos, n_vel), terms)
         return terms
 
     @classmethod
@@ -103,14 +103,14 @@ class SensorNoise(FailureFactor):
         """Per env and step one uniform draw from its own RNG for all its terms (joint pos, joint
         vel, angular velocity, gravity: the numbers of one draw per term in that order), the
         gravity tilted by the episode's bias before its noise; the arithmetic for all envs at once."""
-        n_joints = proprio.joint_pos.shape[-1]
-        terms = [factor._episode_terms(draw, n_joints) for factor, draw in zip(factors, params)]
-        half_widths = np.stack([t[0] for t in terms])                        # [n, 2 J + 6]
+        n_pos, n_vel = proprio.joint_pos.shape[-1], proprio.joint_vel.shape[-1]
+        terms = [factor._episode_terms(draw, n_pos, n_vel) for factor, draw in zip(factors, params)]
+        half_widths = np.stack([t[0] for t in terms])                        # [n, n_pos + n_vel + 6]
         noise = np.stack([ctx.rng.uniform(-1, 1, half_widths.shape[1]) for ctx in ctxs]) * half_widths
-        j, g = n_joints, 2 * n_joints + 3
-        proprio.joint_pos = proprio.joint_pos + noise[:, :j]
-        proprio.joint_vel = proprio.joint_vel + noise[:, j:2 * j]
-        proprio.base_ang_vel = proprio.base_ang_vel + noise[:, 2 * j:g]
+        v, g = n_pos + n_vel, n_pos + n_vel + 3
+        proprio.joint_pos = proprio.joint_pos + noise[:, :n_pos]
+        proprio.joint_vel = proprio.joint_vel + noise[:, n_pos:v]
+        proprio.base_ang_vel = proprio.base_ang_vel + noise[:, v:g]
         gravity = proprio.projected_gravity
         tilted = [row for row, t in enumerate(terms) if t[3]]
         if tilted:
