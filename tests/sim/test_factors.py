@@ -714,6 +714,12 @@ def test_sensor_noise_of_a_batch_of_envs_is_each_envs_noise_alone(robot, default
                 np.testing.assert_array_equal(getattr(seen, n)[row], getattr(alone[row][step], n), err_msg=n)
     for n, v in stacked.items():
         np.testing.assert_array_equal(v, np.stack([getattr(t, n) for t in true]))
+    # The draws are rng.uniform(-1, 1)'s, one call per term in the order the factor documents
+    # (the numbers datasets made before the batched code hold).
+    twin = np.random.default_rng(1)                           # env 1's RNG: no tilt, no IMU terms
+    want = [twin.uniform(-1, 1, 29) * (9.0 * 0.01), twin.uniform(-1, 1, 29) * (9.0 * 0.1)]   # draw x half-width
+    np.testing.assert_array_equal(alone[1][0].joint_pos, true[1].joint_pos + want[0])
+    np.testing.assert_array_equal(alone[1][0].joint_vel, true[1].joint_vel + want[1])
 
 
 @pytest.mark.parametrize("axis", [0.0, 1.9])

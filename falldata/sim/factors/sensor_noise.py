@@ -42,16 +42,23 @@ def tilt_gravity(gravity: np.ndarray, bias_rad, axis) -> np.ndarray:
     gravity = np.asarray(gravity, dtype=np.float64)
     if np.ndim(axis) == 0:
         axis = np.array([np.cos(axis), np.sin(axis), 0.0])
-    g, a = np.atleast_2d(gravity), np.atleast_2d(axis)
     bias = np.asarray(bias_rad, dtype=np.float64).reshape(-1, 1)
-    c, s = np.cos(bias), np.sin(bias)
-    # axis x gravity and axis . gravity written out: np.cross's and np.dot's own operations in
-    # their order, for all rows at once (this runs every control step of every noisy episode).
-    (a0, a1, a2), (b0, b1, b2) = a.T, g.T
-    cross = np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
-    dot = (a0 * b0 + a1 * b1 + a2 * b2)[:, None]
-    out = g * c + cross * s + a * dot * (1.0 - c)
+    out = _rodrigues(np.atleast_2d(gravity), np.atleast_2d(axis), np.cos(bias), np.sin(bias))
     return out[0] if gravity.ndim == 1 else out
+
+
+def _rodrigues(g: np.ndarray, a: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Rows of `g` [n, 3] rotated about the unit axes `a` [n, 3] by angles of cosine `c` and sine
+    `s` [n, 1]. axis x gravity and axis . gravity are written out: np.cross's and np.dot's own
+    operations in their order, for all rows at once (this runs every control step of every
+    noisy episode)."""
+    (a0, a1, a2), (b0, b1, b2) = a.T, g.T
+    cross = np.empty_like(g)
+    cross[:, 0] = a1 * b2 - a2 * b1
+    cross[:, 1] = a2 * b0 - a0 * b2
+    cross[:, 2] = a0 * b1 - a1 * b0
+    dot = (a0 * b0 + a1 * b1 + a2 * b2)[:, None]
+    return g * c + cross * s + a * dot * (1.0 - c)
 
 
 class SensorNoise(FailureFactor):
@@ -79,10 +86,10 @@ class SensorNoise(FailureFactor):
         proprio.base_ang_vel, proprio.projected_gravity = one.base_ang_vel[0], one.projected_gravity[0]
         proprio.joint_pos, proprio.joint_vel = one.joint_pos[0], one.joint_vel[0]
 
-    def _episode_terms(self, params, n_pos: int, n_vel: int) -> tuple[np.ndarray, float, float, float]:
-        """(half-widths [n_pos + n_vel + 6] of the per-step draw: joint pos, joint vel, ang vel, gravity;
-        cos and sin of the tilt axis's direction; the tilt bias, rad): fixed for the episode, so
-        kept (a factor instance serves one episode)."""
+    def _episode_terms(self, params, n_pos: int, n_vel: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """(half-widths [n_pos + n_vel + 6] of the per-step draw: joint pos, joint vel, ang vel,
+        gravity; the tilt as [axis x, axis y, 0, cos, sin] of its angle, None without one): fixed
+        for the episode, so kept (a factor instance serves one episode)."""
         cached = getattr(self, "_terms", None)
         if cached is not None and cached[0] is params and cached[1] == (n_pos, n_vel):
             return cached[2]
@@ -93,8 +100,9 @@ class SensorNoise(FailureFactor):
         half_widths = np.concatenate([np.full(n_pos, k * base.get("dof_pos", 0.0)),
                                       np.full(n_vel, k * base.get("dof_vel", 0.0)),
                                       np.full(3, ang_vel_hw), np.full(3, gravity_hw)])
-        direction = params.get("imu_tilt_axis_rad", 0.0)
-        terms = (half_widths, float(np.cos(direction)), float(np.sin(direction)), params.get("imu_tilt_bias_rad", 0.0))
+        bias, direction = params.get("imu_tilt_bias_rad", 0.0), params.get("imu_tilt_axis_rad", 0.0)
+        tilt = np.array([np.cos(direction), np.sin(direction), 0.0, np.cos(bias), np.sin(bias)]) if bias else None
+        terms = (half_widths, tilt)
         self._terms = (params, (n_pos, n_vel), terms)
         return terms
 
@@ -105,17 +113,21 @@ class SensorNoise(FailureFactor):
         gravity tilted by the episode's bias before its noise; the arithmetic for all envs at once."""
         n_pos, n_vel = proprio.joint_pos.shape[-1], proprio.joint_vel.shape[-1]
         terms = [factor._episode_terms(draw, n_pos, n_vel) for factor, draw in zip(factors, params)]
-        half_widths = np.stack([t[0] for t in terms])                        # [n, n_pos + n_vel + 6]
-        noise = np.stack([ctx.rng.uniform(-1, 1, half_widths.shape[1]) for ctx in ctxs]) * half_widths
+        half_widths = np.empty((len(terms), n_pos + n_vel + 6))
+        draws = np.empty_like(half_widths)
+        for row, (t, ctx) in enumerate(zip(terms, ctxs)):
+            half_widths[row] = t[0]
+            ctx.rng.random(out=draws[row])               # the doubles rng.uniform(-1, 1) scales
+        # rng.uniform(-1, 1)'s own arithmetic, low + (high - low) * u, on all rows at once.
+        noise = (-1.0 + 2.0 * draws) * half_widths
         v, g = n_pos + n_vel, n_pos + n_vel + 3
         proprio.joint_pos = proprio.joint_pos + noise[:, :n_pos]
         proprio.joint_vel = proprio.joint_vel + noise[:, n_pos:v]
         proprio.base_ang_vel = proprio.base_ang_vel + noise[:, v:g]
         gravity = proprio.projected_gravity
-        tilted = [row for row, t in enumerate(terms) if t[3]]
+        tilted = [row for row, t in enumerate(terms) if t[1] is not None]
         if tilted:
             gravity = np.array(gravity, dtype=np.float64)
-            axis = np.array([[terms[row][1], terms[row][2], 0.0] for row in tilted])
-            bias = np.array([terms[row][3] for row in tilted])
-            gravity[tilted] = tilt_gravity(gravity[tilted], bias, axis)
+            tilt = np.stack([terms[row][1] for row in tilted])               # [m, 5]
+            gravity[tilted] = _rodrigues(gravity[tilted], tilt[:, :3], tilt[:, 3:4], tilt[:, 4:5])
         proprio.projected_gravity = gravity + noise[:, g:]
