@@ -209,9 +209,9 @@ class DatasetWriter:
     """The one owner of a dataset directory while it is generated.
 
     create or resume (`open`) -> `add` shards as they are simulated -> `save` (after each of the
-    first MANIFEST_SAVE_FRACTION shards, then less often) -> `finalize`. Shard k holds episodes [k*S, (k+1)*S); shards are written strictly in
-    shard order, so the global frame `index` is contiguous and a run stopped anywhere leaves a
-    prefix of complete shards.
+    first MANIFEST_SAVE_FRACTION shards, then less often) -> `finalize`. Shard k holds episodes
+    [k*S, (k+1)*S); shards are written strictly in shard order, so the global frame `index` is
+    contiguous and a run stopped anywhere leaves a prefix of complete shards.
 
     Resuming checks the config hash, then verifies every shard the manifest records (its data
     and episode files against their sha256, its partial statistics by reading them back). A

@@ -36,22 +36,11 @@ class SensorNoiseConfig:
     imu_tilt_bias_rad: tuple[float, float] = (0.0, 0.03)        # constant tilt of projected gravity
 
 
-def tilt_gravity(gravity: np.ndarray, bias_rad, axis) -> np.ndarray:
-    """`gravity` [3] or [n, 3] rotated by `bias_rad` (scalar or [n]) about a horizontal axis
-    (Rodrigues): `axis` is its direction in rad, or its unit vectors [n, 3] (z = 0)."""
-    gravity = np.asarray(gravity, dtype=np.float64)
-    if np.ndim(axis) == 0:
-        axis = np.array([np.cos(axis), np.sin(axis), 0.0])
-    bias = np.asarray(bias_rad, dtype=np.float64).reshape(-1, 1)
-    out = _rodrigues(np.atleast_2d(gravity), np.atleast_2d(axis), np.cos(bias), np.sin(bias))
-    return out[0] if gravity.ndim == 1 else out
-
-
-def _rodrigues(g: np.ndarray, a: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Rows of `g` [n, 3] rotated about the unit axes `a` [n, 3] by angles of cosine `c` and sine
-    `s` [n, 1]. axis x gravity and axis . gravity are written out: np.cross's and np.dot's own
-    operations in their order, for all rows at once (this runs every control step of every
-    noisy episode)."""
+def tilt_gravity(g: np.ndarray, a: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Rows of gravity `g` [n, 3] rotated (Rodrigues) about the horizontal unit axes `a` [n, 3] by
+    angles of cosine `c` and sine `s` [n, 1]. axis x gravity and axis . gravity are written out:
+    np.cross's and np.dot's own operations in their order, for all rows at once (this runs every
+    control step of every noisy episode)."""
     (a0, a1, a2), (b0, b1, b2) = a.T, g.T
     cross = np.empty_like(g)
     cross[:, 0] = a1 * b2 - a2 * b1
@@ -67,6 +56,7 @@ class SensorNoise(FailureFactor):
 
     def __init__(self, config: SensorNoiseConfig = SensorNoiseConfig()):
         self.config = config
+        self._terms = None                  # (params, sizes, _episode_terms' result) of its episode
 
     def sample(self, rng):
         c = self.config
@@ -90,7 +80,7 @@ class SensorNoise(FailureFactor):
         """(half-widths [n_pos + n_vel + 6] of the per-step draw: joint pos, joint vel, ang vel,
         gravity; the tilt as [axis x, axis y, 0, cos, sin] of its angle, None without one): fixed
         for the episode, so kept (a factor instance serves one episode)."""
-        cached = getattr(self, "_terms", None)
+        cached = self._terms
         if cached is not None and cached[0] is params and cached[1] == (n_pos, n_vel):
             return cached[2]
         k, base = params["scale"], params["training_noise"]
@@ -129,5 +119,5 @@ class SensorNoise(FailureFactor):
         if tilted:
             gravity = np.array(gravity, dtype=np.float64)
             tilt = np.stack([terms[row][1] for row in tilted])               # [m, 5]
-            gravity[tilted] = _rodrigues(gravity[tilted], tilt[:, :3], tilt[:, 3:4], tilt[:, 4:5])
+            gravity[tilted] = tilt_gravity(gravity[tilted], tilt[:, :3], tilt[:, 3:4], tilt[:, 4:5])
         proprio.projected_gravity = gravity + noise[:, g:]
