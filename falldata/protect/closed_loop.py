@@ -309,7 +309,11 @@ def simulate_protect(out_dir: Path, predictor_run: Path, controller: str, episod
     # Only the episodes whose stream reaches the threshold are simulated again; the rest are
     # their twins (TwinEpisodes), to the bit (tests/protect/test_closed_loop.py).
     twins = TwinEpisodes(twin, config, pol.contract.command_ranges, fall_probs, threshold, features) if reuse_twins else None
-    switches = simulate_protected(writer, config, policy, protection, episodes, workers or os.cpu_count() or 1, twins)
+    try:
+        switches = simulate_protected(writer, config, policy, protection, episodes, workers or os.cpu_count() or 1,
+                                      twins)
+    finally:
+        writer.close()          # every stored shard in the manifest, also when the simulation fails
     engaged_at = {i: None if s is None else s[0] for i, s in switches.items()}
     writer.finalize()
 

@@ -56,7 +56,8 @@ class FallConfirmConfig:
 def pelvis_tilt_rad(quat_wxyz: np.ndarray) -> float:
     """Angle between the pelvis z axis and the world vertical (rad): acos(R[2, 2])."""
     w, x, y, z = quat_wxyz
-    return float(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
+    cos_tilt = 1.0 - 2.0 * (x * x + y * y)
+    return float(np.arccos(min(max(cos_tilt, -1.0), 1.0)))     # np.clip's value, without its dispatch
 
 
 @dataclass

@@ -160,6 +160,10 @@ class _Batch:
         self.dof_adr = _index(robot.dof_adr)
         self.torque_adr = _index(robot.actuator_torque_adr)
         self.limit_adr = _index(robot.limit_torque_adr)
+        # The torque and limit-torque sensors as one slice, when they are adjacent (they are).
+        self.n_torque = len(robot.actuator_torque_adr)
+        both = _index(np.concatenate([robot.actuator_torque_adr, robot.limit_torque_adr]))
+        self.torque_limit_adr = both if isinstance(both, slice) and both.step == 1 else None
         self.protected_part = [int(p) for p in robot.protected_contact_part]
         self.n_parts = len(robot.protected_names)
         self.body_ids = _index(robot.body_ids)
@@ -342,6 +346,13 @@ class SimEnv:
         onsets = [draw.onset_s for _, draw in self.factors] or [spec.warmup_s]
         self._recovered_at_s = max(onsets) + ep.slip_wait_s * any(
             d.name == "foot_slip" for d in spec.factors) + ep.recovery_window_s
+        # The step at which a quiet episode (below) ends: the first whose time reaches
+        # _recovered_at_s (the same comparison as _check_end's), or the last step.
+        quiet_end = max(int(self._recovered_at_s / CONTROL_DT_S) - 2, 0)
+        while quiet_end * CONTROL_DT_S < self._recovered_at_s:
+            quiet_end += 1
+        self._quiet_end_step = min(quiet_end, self.max_steps)
+        self._quiet = self._is_quiet()
         self.done = False
         self._reschedule()
 
@@ -492,6 +503,7 @@ class SimEnv:
         and opening a contact window at the first non-foot contact."""
         d, m = self.data, self._stepping_model()
         self._state_changed()
+        self._quiet = False                            # MjData's bad-qacc count may rise: checked
         sensordata, cfrc_int, found = self._sensordata, self._cfrc_int, self.nonfoot_found_adr
         step, count_nonzero = mujoco.mj_step, np.count_nonzero
         sim_step, watch = self.sim_step, self._watch_contact
@@ -529,6 +541,7 @@ class SimEnv:
         geom = self._ground_geom_of(int(robot.body_ids[row]), contact_pairs)
         self.falls.open(self.sim_step, SIM_DT_S, robot.body_names[row], geom)
         self._watch_contact = False
+        self._quiet = False
         self._reschedule()
 
     def _ground_geom_of(self, body_id: int, contact_pairs=None) -> str | None:
@@ -557,14 +570,28 @@ class SimEnv:
             self._watch_contact = True
             self._reschedule()
 
+    def _is_quiet(self) -> bool:
+        """Whether _finish_step has nothing to do but count the step and test its end (`_quiet`):
+        a constant command, no confirmation window open, no fall confirmed, a valid episode, and
+        no serial mj_step since the last _finish_step (only serial steps raise MjData's bad-qacc
+        count: the batch's warnings send a step to serial replay)."""
+        return not (self._command_varies or self.falls.is_open or self.impact_sim_step is not None
+                    or self.invalid_reason is not None)
+
     def _finish_step(self, finite: bool) -> None:
         """Advance to the next control step: command, end of episode (`finite`: qpos/qvel are)."""
+        if finite and self._quiet:
+            # _check_end's outcome here: the time reaches _recovered_at_s, or the last step.
+            self.step += 1
+            self.done = self.step >= self._quiet_end_step
+            return
         self.step += 1
         if self._command_varies:
             self.command[:] = self.spec.command_at(self.time_s)
         if self.falls.is_open and finite:
             self._update_fall()
         self._check_end(finite)
+        self._quiet = self._is_quiet()
 
     def _check_end(self, finite: bool | None = None) -> None:
         if finite is None:
@@ -695,7 +722,7 @@ def _act_and_step_batch(envs: Sequence[SimEnv], sel, actions: np.ndarray, action
     B = batch.buffers
     steps = np.array([env.step for env in envs])
     rows = (sel, steps) if isinstance(sel, np.ndarray) else (np.arange(len(envs)), steps)
-    actions = np.clip(actions, -ACTION_CLIP, ACTION_CLIP)
+    actions = np.minimum(np.maximum(actions, -ACTION_CLIP), ACTION_CLIP)       # np.clip's values
     default = batch.default_joint_pos[sel]
     targets = default + action_scale * actions
     for row, action in (replaced or {}).items():
@@ -708,7 +735,11 @@ def _act_and_step_batch(envs: Sequence[SimEnv], sel, actions: np.ndarray, action
     Q, V, C = batch.qpos, batch.qvel, batch.ctrl
     B["pd_target"][rows] = C[sel]
     _record_peaks_batch(batch, sel, rows)
-    finite = (np.isfinite(Q[sel]).all(axis=1) & np.isfinite(V[sel]).all(axis=1)).tolist()
+    qpos, qvel = Q[sel], V[sel]
+    if np.isfinite(qpos).all() and np.isfinite(qvel).all():
+        finite = [True] * len(envs)
+    else:
+        finite = (np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1)).tolist()
     for env, ok in zip(envs, finite):
         env._finish_step(ok)
 
@@ -717,8 +748,13 @@ def _record_peaks_batch(batch: _Batch, sel, rows) -> None:
     """Per-substep peaks of this step, from the [slot, substep, ...] sensor and cfrc buffers."""
     B = batch.buffers
     s = batch.sensor[sel]                                               # [n, sub, nsensordata]
-    B["peak.joint_torque_nm"][rows] = np.abs(s[:, :, batch.torque_adr]).max(axis=1)
-    B["peak.joint_limit_torque_nm"][rows] = np.abs(s[:, :, batch.limit_adr]).max(axis=1)
+    if batch.torque_limit_adr is not None:          # both in one pass over their adjacent sensors
+        peak = np.abs(s[:, :, batch.torque_limit_adr]).max(axis=1)
+        B["peak.joint_torque_nm"][rows] = peak[:, :batch.n_torque]
+        B["peak.joint_limit_torque_nm"][rows] = peak[:, batch.n_torque:]
+    else:
+        B["peak.joint_torque_nm"][rows] = np.abs(s[:, :, batch.torque_adr]).max(axis=1)
+        B["peak.joint_limit_torque_nm"][rows] = np.abs(s[:, :, batch.limit_adr]).max(axis=1)
     components = [s[:, :, adr] for adr in batch.contact_force_adr]     # 3 x [n, sub, body + protected geom]
     force = _norm3(*components)
     force_peak = force.max(axis=1)
@@ -832,12 +868,12 @@ class BatchPhysics:
         if not on:
             return
         slots = np.array([env.slot for env in on])
-        before = engine.state[slots].copy()
-        warnings_before = engine.warning[slots, :, 1].copy()   # [n, mjNWARNING] counts
+        before = engine.state[slots]                            # (an indexed read: a copy)
+        # Per simulation, its warnings' total count: counts only rise while it steps.
+        warnings_before = engine.warning[:, :, 1].sum(axis=1)
         rollout_recorded(engine, slots, self.records, SUBSTEPS, control=ctrl)
-        sensor = self.batch.sensor
-        warned = (engine.warning[slots, :, 1] != warnings_before).any(axis=1).tolist()
-        touched = sensor[slots][:, :, self.nonfoot_found_adr].any(axis=(1, 2)).tolist()
+        warned = (engine.warning[:, :, 1].sum(axis=1) != warnings_before)[slots].tolist()
+        touched = self.batch.sensor[:, :, self.nonfoot_found_adr].any(axis=(1, 2))[slots].tolist()
         mirrored = []                                           # rows whose MjData is the batch's state
         for row, env in enumerate(on):
             k = env.slot
