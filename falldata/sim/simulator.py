@@ -40,7 +40,7 @@ from falldata.contracts.attitude import roll_pitch_gravity
 from falldata.sim.config import GenerateConfig
 from falldata.sim.episode import EpisodeSpec, episode_rngs, max_episode_steps
 from falldata.sim.factors import FACTOR_NAMES, EnvContext, FailureFactor, Proprioception, make_factor
-from falldata.sim.falls import FallConfirmer, pelvis_tilt_rad
+from falldata.sim.falls import FallConfirmer
 from falldata.sim.columns import PHYSICS_STATE_SPEC, Feature, step_buffers
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy, build_observation
 from falldata.sim.batch import BATCH_STATE, batch_fields, rollout_recorded, state_subset_index, steps_on_batch
@@ -555,14 +555,14 @@ class SimEnv:
                     return self.robot.geom_names[mine] or f"geom_{mine}"
         return None
 
-    def _update_fall(self) -> None:
-        """Feed the open confirmation window with this control step's end state."""
-        # The step's end state from the batch's rows (MjData's, mirrored or not): qpos, and the
-        # last substep's sensordata.
-        qpos, sensor = self.batch.qpos[self.slot], self.sensor_buf
-        in_contact = bool(np.count_nonzero(sensor[-1, self.nonfoot_found_adr]))
-        force_n = float(np.sqrt((sensor[:, self.nonfoot_force_adr] ** 2).sum(axis=2)).max())
-        verdict = self.falls.update(self.time_s, float(qpos[2]), pelvis_tilt_rad(qpos[3:7]), in_contact, force_n)
+    def _update_fall(self, measures: tuple[float, float, bool, float] | None = None) -> None:
+        """Feed the open confirmation window with this control step's end state: `measures`
+        (pelvis height m, tilt rad, non-foot contact at the last substep, largest non-foot
+        contact force N over the substeps) as _window_measures gives them, by default this env's."""
+        if measures is None:
+            measures = _window_measures(self.batch, [self.slot], self.nonfoot_found_adr, self.nonfoot_force_adr)[0]
+        height_m, tilt_rad, in_contact, force_n = measures
+        verdict = self.falls.update(self.time_s, height_m, tilt_rad, in_contact, force_n)
         if verdict == "fall":
             fall = self.falls.fall
             self.impact_sim_step, self.impact_body, self.impact_geom = fall.sim_step, fall.body, fall.geom
@@ -578,8 +578,9 @@ class SimEnv:
         return not (self._command_varies or self.falls.is_open or self.impact_sim_step is not None
                     or self.invalid_reason is not None)
 
-    def _finish_step(self, finite: bool) -> None:
-        """Advance to the next control step: command, end of episode (`finite`: qpos/qvel are)."""
+    def _finish_step(self, finite: bool, measures: tuple[float, float, bool, float] | None = None) -> None:
+        """Advance to the next control step: command, end of episode (`finite`: qpos/qvel are;
+        `measures`: the open window's, see _update_fall)."""
         if finite and self._quiet:
             # _check_end's outcome here: the time reaches _recovered_at_s, or the last step.
             self.step += 1
@@ -589,7 +590,7 @@ class SimEnv:
         if self._command_varies:
             self.command[:] = self.spec.command_at(self.time_s)
         if self.falls.is_open and finite:
-            self._update_fall()
+            self._update_fall(measures)
         self._check_end(finite)
         self._quiet = self._is_quiet()
 
@@ -740,8 +741,28 @@ def _act_and_step_batch(envs: Sequence[SimEnv], sel, actions: np.ndarray, action
         finite = [True] * len(envs)
     else:
         finite = (np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1)).tolist()
-    for env, ok in zip(envs, finite):
-        env._finish_step(ok)
+    # The open confirmation windows' measures, for all such envs at once.
+    windows = [row for row, env in enumerate(envs) if not env._quiet and finite[row] and env.falls.is_open]
+    measures = dict(zip(windows, _window_measures(
+        batch, [envs[row].slot for row in windows], envs[0].nonfoot_found_adr, envs[0].nonfoot_force_adr))) \
+        if windows else {}
+    for row, (env, ok) in enumerate(zip(envs, finite)):
+        env._finish_step(ok, measures.get(row))
+
+
+def _window_measures(batch: _Batch, slots: list[int], found_adr: np.ndarray, force_adr: np.ndarray) -> list[tuple]:
+    """Per slot of `slots`, what a confirmation window reads at the end of a control step: (pelvis
+    height m, pelvis tilt rad (falls.pelvis_tilt_rad), any non-foot contact at the last substep,
+    the largest non-foot contact force over the substeps N), as Python values. `found_adr` [n] and
+    `force_adr` [n, 3]: the non-foot bodies' contact sensors (found, force)."""
+    qpos = batch.qpos[slots]                                           # [m, nq]
+    sensor = batch.sensor[slots]                                       # [m, SUBSTEPS, nsensordata]
+    in_contact = (np.take(sensor[:, -1], found_adr, axis=1) != 0).any(axis=1)
+    force = np.take(sensor, force_adr, axis=2)                         # [m, SUBSTEPS, n, 3]
+    force_n = np.sqrt((force ** 2).sum(axis=3)).max(axis=(1, 2))
+    x, y = qpos[:, 4], qpos[:, 5]                                      # pelvis_tilt_rad's arithmetic
+    tilt_rad = np.arccos(np.minimum(np.maximum(1.0 - 2.0 * (x * x + y * y), -1.0), 1.0))
+    return list(zip(qpos[:, 2].tolist(), tilt_rad.tolist(), in_contact.tolist(), force_n.tolist()))
 
 
 def _record_peaks_batch(batch: _Batch, sel, rows) -> None:
