@@ -828,13 +828,15 @@ class BatchPhysics:
         self.nonfoot_found_adr = robot.body_contact_adr[_nonfoot_rows(robot), 0]    # as SimEnv's
         # Live views of the simulations' qpos / qvel / ctrl inside their state rows (`bind`).
         self.state_qpos, self.state_qvel, self.state_ctrl = (self.engine.bind(f) for f in ("qpos", "qvel", "ctrl"))
-        # The recorded physics state (PHYSICS_STATE_SPEC) within a simulation's BATCH_STATE row.
-        self.physics_index = state_subset_index(robot.model, BATCH_STATE, PHYSICS_STATE_SPEC)
+        # The recorded physics state (PHYSICS_STATE_SPEC) within a simulation's BATCH_STATE row
+        # (a slice where its components are adjacent: they lead the integration state).
+        self.physics_index = _index(state_subset_index(robot.model, BATCH_STATE, PHYSICS_STATE_SPEC))
 
     def physics_state(self, slots) -> np.ndarray:
         """[len(slots), PHYSICS_STATE_SPEC size]: the simulations' states, as mj_getState
         of their mirrored MjData gives them."""
-        return self.engine.state[slots][:, self.physics_index]
+        index = self.physics_index
+        return self.engine.state[slots, index] if isinstance(index, slice) else self.engine.state[slots][:, index]
 
     def mirror(self, env: "SimEnv", whole: bool = False) -> None:
         """Copy `env`'s simulation state, and its last substep's sensordata, into its MjData;
