@@ -333,3 +333,45 @@ def test_peak_columns_are_the_substep_maxima_and_torques_respect_limits(robot, p
         np.testing.assert_array_equal(f["peak.joint_limit_torque_nm"][k], np.max(lim, axis=0).astype(np.float32))
         np.testing.assert_array_equal(f["peak.contact_force_n"][k], np.max(contact, axis=0).astype(np.float32))
         assert np.all(np.max(tau, axis=0) <= limit + 1e-9)
+
+
+def test_quiet_step_end_is_the_full_check(robot, policy, episodes, monkeypatch):
+    """The shortcut for quiet envs (no window, no fall, constant command, no serial step: the end
+    is one comparison with _quiet_end_step) ends every episode where the full check ends it."""
+    from falldata.sim.simulator import SimEnv
+
+    monkeypatch.setattr(SimEnv, "_is_quiet", lambda self: False)       # the full check every step
+    full = _run(robot, policy, [STAND, FALL, WALK, MODIFYING], n_envs=2)
+    for result in full:
+        quick = episodes[result.spec.episode_index]
+        _assert_same_frames(result, quick)
+        assert result.contact_events == quick.contact_events
+    assert episodes[STAND.episode_index].length == int(round((1.0 + 2.0) / CONTROL_DT_S))   # warm-up + window
+
+
+@pytest.mark.unit
+def test_window_measures_of_a_batch_are_each_envs_own(robot):
+    """_window_measures over several slots gives, per slot, the per-env formulas: pelvis height,
+    falls.pelvis_tilt_rad, any non-foot contact at the last substep, the largest non-foot force."""
+    from types import SimpleNamespace
+
+    from falldata.sim.falls import pelvis_tilt_rad
+    from falldata.sim.simulator import _nonfoot_rows, _window_measures
+
+    rng = np.random.default_rng(3)
+    n_slots, model = 5, robot.model
+    sensor = rng.normal(size=(n_slots, SUBSTEPS, model.nsensordata)) * 300.0
+    rows = _nonfoot_rows(robot)
+    found, force = robot.body_contact_adr[rows, 0], robot.body_contact_adr[rows, 1:4]
+    sensor[:, :, found] = rng.random((n_slots, SUBSTEPS, len(rows))) < 0.05
+    sensor[1, -1, found] = 0.0                                          # slot 1: no contact at the end
+    qpos = rng.normal(size=(n_slots, model.nq))
+    qpos[:, 3:7] /= np.linalg.norm(qpos[:, 3:7], axis=1, keepdims=True)
+    slots = [4, 1, 2]
+    got = _window_measures(SimpleNamespace(qpos=qpos, sensor=sensor), slots, found, force)
+    for (height, tilt, contact, force_n), k in zip(got, slots):
+        assert height == qpos[k, 2]
+        assert tilt == pelvis_tilt_rad(qpos[k, 3:7])
+        assert contact == bool(np.count_nonzero(sensor[k, -1, found]))
+        assert force_n == float(np.sqrt((sensor[k][:, force] ** 2).sum(axis=2)).max())
+    assert got[1][2] is False and isinstance(got[0][3], float)
