@@ -1,7 +1,8 @@
 """How far can a simple protective strategy lower fall damage, chosen per state with hindsight?
 
     python scripts/posture_oracle.py INIT_DIR [--states N] [--candidates K] [--seed S] [--workers W]
-                                     [--policy policy/pretrained/policy.onnx] [--out FILE.json]
+                                     [--family uniform|arms-tucked] [--policy policy/pretrained/policy.onnx]
+                                     [--out FILE.json]
 
 A diagnostic for issue 15, not a controller to deploy. On the first N states of an init-state
 set (use a training-side set: the choice below looks at the outcomes), every state is run
@@ -10,6 +11,8 @@ strategies. A posture strategy holds one PD target from the switch on: the joint
 fraction `alpha` of the way from their positions at the switch towards a random posture P
 (uniform within each joint's range), with the leg/waist and arm kp a multiple of the nominal
 walking policy's and the kd the shipped policy's (10 on the legs and waist, nominal on the arms).
+`--family arms-tucked` draws only the legs and waist so; the arms go all the way to the
+default-pose baseline's arms (against the body, falldata.protect.controllers.DEFAULT_POSE_ARM_RAD).
 The same K strategies are tried on every state.
 
 It prints, against damping mode on the same states:
@@ -38,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from falldata.contracts.walking import NominalPolicy  # noqa: E402
 from falldata.protect.init_states import open_init_states  # noqa: E402
 from falldata.protect import eval_damage as ed  # noqa: E402
-from falldata.protect.controllers import DAMPING_KD_NMS_PER_RAD  # noqa: E402
+from falldata.protect.controllers import DAMPING_KD_NMS_PER_RAD, default_pose  # noqa: E402
 from falldata.protect.rollout import TRIAL_MODEL_FIELDS, ProtectiveTrial, rollout_protective_episodes  # noqa: E402
 from falldata.sim.pd import PdCommand, nominal_gains  # noqa: E402
 from falldata.sim.restore import apply_model_edits, reset_model, restore_step  # noqa: E402
@@ -50,7 +53,7 @@ ARM_WORDS = ("shoulder", "elbow", "wrist")
 class PostureController:
     """Hold target q0 + alpha (P - q0) from the switch (q0: the joints at the switch)."""
 
-    def __init__(self, posture_rad: np.ndarray, alpha: float, kp_nm_per_rad: np.ndarray, kd_nms_per_rad: np.ndarray):
+    def __init__(self, posture_rad: np.ndarray, alpha: np.ndarray, kp_nm_per_rad: np.ndarray, kd_nms_per_rad: np.ndarray):
         self.posture, self.alpha, self.kp, self.kd = posture_rad, alpha, kp_nm_per_rad, kd_nms_per_rad
 
     def reset(self, model, data, robot) -> None:
@@ -61,13 +64,26 @@ class PostureController:
         return self._command
 
 
-def candidates(robot, k: int, seed: int) -> list[dict]:
-    """K posture strategies: posture uniform in the joint ranges, alpha, leg and arm kp scales."""
+def arm_joints(robot) -> np.ndarray:
+    """[J] bool: the shoulder, elbow and wrist joints."""
+    return np.array([any(w in name for w in ARM_WORDS) for name in robot.joint_names])
+
+
+def candidates(robot, k: int, seed: int, family: str = "uniform") -> list[dict]:
+    """K posture strategies: posture uniform in the joint ranges, alpha per joint, leg and arm kp
+    scales; `arms-tucked`: the arms' posture the default-pose baseline's, reached fully."""
     rng = np.random.default_rng(seed)
     lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
-    return [{"posture": rng.uniform(lo, hi).tolist(), "alpha": float(rng.uniform(0.3, 1.0)),
-             "leg_kp_scale": float(rng.choice([0.05, 0.15, 0.4, 1.0])),
-             "arm_kp_scale": float(rng.choice([0.05, 0.15, 0.4, 1.0]))} for _ in range(k)]
+    arm, tucked = arm_joints(robot), default_pose(robot)
+    out = []
+    for _ in range(k):
+        posture, alpha = rng.uniform(lo, hi), np.full(len(lo), rng.uniform(0.3, 1.0))
+        if family == "arms-tucked":
+            posture, alpha = np.where(arm, tucked, posture), np.where(arm, 1.0, alpha)
+        out.append({"posture": posture.tolist(), "alpha": alpha.tolist(),
+                    "leg_kp_scale": float(rng.choice([0.05, 0.15, 0.4, 1.0])),
+                    "arm_kp_scale": float(rng.choice([0.05, 0.15, 0.4, 1.0]))})
+    return out
 
 
 def _controller(spec: dict | str, k: int):
@@ -75,10 +91,10 @@ def _controller(spec: dict | str, k: int):
         return ed._controller(spec, k, None)
     robot = ed._WORKER["robot"]
     kp0, kd0 = nominal_gains(robot)
-    arm = np.array([any(w in name for w in ARM_WORDS) for name in robot.joint_names])
+    arm = arm_joints(robot)
     kp = np.where(arm, spec["arm_kp_scale"], spec["leg_kp_scale"]) * kp0
     kd = np.where(arm, kd0, DAMPING_KD_NMS_PER_RAD)
-    return PostureController(np.asarray(spec["posture"]), spec["alpha"], kp, kd)
+    return PostureController(np.asarray(spec["posture"]), np.asarray(spec["alpha"]), kp, kd)
 
 
 def run_task(task) -> list[tuple[float, float, float, bool]]:
@@ -103,6 +119,7 @@ def main(argv=None) -> int:
     parser.add_argument("--candidates", type=int, default=96)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--family", choices=("uniform", "arms-tucked"), default="uniform")
     parser.add_argument("--policy", default=str(Path(__file__).resolve().parents[1] / "policy/pretrained/policy.onnx"))
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -118,7 +135,7 @@ def main(argv=None) -> int:
     context = mp.get_context("fork")
     with ProcessPoolExecutor(args.workers, mp_context=context, initializer=ed._init_worker,
                              initargs=(policy_name, None)) as pool:
-        specs = ["damping", args.policy] + candidates(robot, args.candidates, args.seed)
+        specs = ["damping", args.policy] + candidates(robot, args.candidates, args.seed, args.family)
         pairs = [(i, j) for j in range(len(specs)) for i in range(n)]
         tasks = [pairs[s: s + ed.TRIALS_PER_TASK] for s in range(0, len(pairs), ed.TRIALS_PER_TASK)]
         out = np.full((n, len(specs), 4), np.nan)
