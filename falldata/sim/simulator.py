@@ -571,10 +571,11 @@ class SimEnv:
             self._reschedule()
 
     def _is_quiet(self) -> bool:
-        """Whether _finish_step has nothing to do but count the step and test its end (`_quiet`):
-        a constant command, no confirmation window open, no fall confirmed, a valid episode, and
-        no serial mj_step since the last _finish_step (only serial steps raise MjData's bad-qacc
-        count: the batch's warnings send a step to serial replay)."""
+        """Whether _finish_step has nothing to do but count the step and test its end: a constant
+        command, no confirmation window open, no fall confirmed, a valid episode. (`_quiet` holds
+        this; a serial mj_step, or a window opening, clears it until the next full check, which
+        then reads MjData's bad-qacc count: only serial steps raise it, since the batch's
+        warnings send a step to serial replay.)"""
         return not (self._command_varies or self.falls.is_open or self.impact_sim_step is not None
                     or self.invalid_reason is not None)
 
@@ -896,7 +897,7 @@ class BatchPhysics:
         warnings_before = engine.warning[:, :, 1].sum(axis=1)
         rollout_recorded(engine, slots, self.records, SUBSTEPS, control=ctrl)
         warned = (engine.warning[:, :, 1].sum(axis=1) != warnings_before)[slots].tolist()
-        touched = self.batch.sensor[:, :, self.nonfoot_found_adr].any(axis=(1, 2))[slots].tolist()
+        touched = np.take(self.batch.sensor, self.nonfoot_found_adr, axis=2).any(axis=(1, 2))[slots].tolist()
         mirrored = []                                           # rows whose MjData is the batch's state
         for row, env in enumerate(on):
             k = env.slot
