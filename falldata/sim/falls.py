@@ -53,11 +53,16 @@ class FallConfirmConfig:
     settle_s: float = 0.2                 # "up" at the window's end = up for this long before it
 
 
+def pelvis_tilts_rad(quat_wxyz: np.ndarray) -> np.ndarray:
+    """[n] angles between the pelvis z axis and the world vertical (rad), acos(R[2, 2]), of [n, 4]
+    quaternions (the clip as maximum-then-minimum: np.clip's values without its dispatch)."""
+    x, y = quat_wxyz[:, 1], quat_wxyz[:, 2]
+    return np.arccos(np.minimum(np.maximum(1.0 - 2.0 * (x * x + y * y), -1.0), 1.0))
+
+
 def pelvis_tilt_rad(quat_wxyz: np.ndarray) -> float:
-    """Angle between the pelvis z axis and the world vertical (rad): acos(R[2, 2])."""
-    w, x, y, z = quat_wxyz
-    cos_tilt = 1.0 - 2.0 * (x * x + y * y)
-    return float(np.arccos(min(max(cos_tilt, -1.0), 1.0)))     # np.clip's value, without its dispatch
+    """pelvis_tilts_rad of one quaternion."""
+    return float(pelvis_tilts_rad(np.asarray(quat_wxyz, dtype=np.float64)[None])[0])
 
 
 @dataclass

@@ -40,7 +40,7 @@ from falldata.contracts.attitude import roll_pitch_gravity
 from falldata.sim.config import GenerateConfig
 from falldata.sim.episode import EpisodeSpec, episode_rngs, max_episode_steps
 from falldata.sim.factors import FACTOR_NAMES, EnvContext, FailureFactor, Proprioception, make_factor
-from falldata.sim.falls import FallConfirmer
+from falldata.sim.falls import FallConfirmer, pelvis_tilts_rad
 from falldata.sim.columns import PHYSICS_STATE_SPEC, Feature, step_buffers
 from falldata.contracts.walking import ACTION_CLIP, CONTROL_DT_S, OBS_DIM, GaitPhase, NominalPolicy, build_observation
 from falldata.sim.batch import BATCH_STATE, batch_fields, rollout_recorded, state_subset_index, steps_on_batch
@@ -158,12 +158,10 @@ class _Batch:
         # the addresses are evenly spaced, so that the batch reads views, not gathers).
         self.qpos_adr = _index(robot.qpos_adr)
         self.dof_adr = _index(robot.dof_adr)
-        self.torque_adr = _index(robot.actuator_torque_adr)
-        self.limit_adr = _index(robot.limit_torque_adr)
-        # The torque and limit-torque sensors as one slice, when they are adjacent (they are).
+        # The torque sensors, then the limit-torque ones: one slice, as they are adjacent, so
+        # that the peaks of both come from one pass.
         self.n_torque = len(robot.actuator_torque_adr)
-        both = _index(np.concatenate([robot.actuator_torque_adr, robot.limit_torque_adr]))
-        self.torque_limit_adr = both if isinstance(both, slice) and both.step == 1 else None
+        self.torque_limit_adr = _index(np.concatenate([robot.actuator_torque_adr, robot.limit_torque_adr]))
         self.protected_part = [int(p) for p in robot.protected_contact_part]
         self.n_parts = len(robot.protected_names)
         self.body_ids = _index(robot.body_ids)
@@ -753,7 +751,7 @@ def _act_and_step_batch(envs: Sequence[SimEnv], sel, actions: np.ndarray, action
 
 def _window_measures(batch: _Batch, slots: list[int], found_adr: np.ndarray, force_adr: np.ndarray) -> list[tuple]:
     """Per slot of `slots`, what a confirmation window reads at the end of a control step: (pelvis
-    height m, pelvis tilt rad (falls.pelvis_tilt_rad), any non-foot contact at the last substep,
+    height m, pelvis tilt rad (falls.pelvis_tilts_rad), any non-foot contact at the last substep,
     the largest non-foot contact force over the substeps N), as Python values. `found_adr` [n] and
     `force_adr` [n, 3]: the non-foot bodies' contact sensors (found, force)."""
     qpos = batch.qpos[slots]                                           # [m, nq]
@@ -761,8 +759,7 @@ def _window_measures(batch: _Batch, slots: list[int], found_adr: np.ndarray, for
     in_contact = (np.take(sensor[:, -1], found_adr, axis=1) != 0).any(axis=1)
     force = np.take(sensor, force_adr, axis=2)                         # [m, SUBSTEPS, n, 3]
     force_n = np.sqrt((force ** 2).sum(axis=3)).max(axis=(1, 2))
-    x, y = qpos[:, 4], qpos[:, 5]                                      # pelvis_tilt_rad's arithmetic
-    tilt_rad = np.arccos(np.minimum(np.maximum(1.0 - 2.0 * (x * x + y * y), -1.0), 1.0))
+    tilt_rad = pelvis_tilts_rad(qpos[:, 3:7])
     return list(zip(qpos[:, 2].tolist(), tilt_rad.tolist(), in_contact.tolist(), force_n.tolist()))
 
 
@@ -770,13 +767,9 @@ def _record_peaks_batch(batch: _Batch, sel, rows) -> None:
     """Per-substep peaks of this step, from the [slot, substep, ...] sensor and cfrc buffers."""
     B = batch.buffers
     s = batch.sensor[sel]                                               # [n, sub, nsensordata]
-    if batch.torque_limit_adr is not None:          # both in one pass over their adjacent sensors
-        peak = np.abs(s[:, :, batch.torque_limit_adr]).max(axis=1)
-        B["peak.joint_torque_nm"][rows] = peak[:, :batch.n_torque]
-        B["peak.joint_limit_torque_nm"][rows] = peak[:, batch.n_torque:]
-    else:
-        B["peak.joint_torque_nm"][rows] = np.abs(s[:, :, batch.torque_adr]).max(axis=1)
-        B["peak.joint_limit_torque_nm"][rows] = np.abs(s[:, :, batch.limit_adr]).max(axis=1)
+    peak = np.abs(s[:, :, batch.torque_limit_adr]).max(axis=1)         # [n, torque + limit sensors]
+    B["peak.joint_torque_nm"][rows] = peak[:, :batch.n_torque]
+    B["peak.joint_limit_torque_nm"][rows] = peak[:, batch.n_torque:]
     components = [s[:, :, adr] for adr in batch.contact_force_adr]     # 3 x [n, sub, body + protected geom]
     force = _norm3(*components)
     force_peak = force.max(axis=1)
