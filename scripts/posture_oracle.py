@@ -64,6 +64,37 @@ class PostureController:
         return self._command
 
 
+class PolicyArmsPostureLegs:
+    """The shipped policy on the arms, a posture strategy on the legs and waist (targets and
+    gains): does a posture's softer landing survive the policy keeping the hands off? (The
+    policy still observes its own leg actions as its last action.)"""
+
+    def __init__(self, policy_path: str, posture: PostureController):
+        from falldata.protect.controllers import OnnxController
+
+        self.policy, self.posture = OnnxController(policy_path), posture
+        self.batch_key = self.policy.batch_key
+
+    def reset(self, model, data, robot) -> None:
+        self.policy.reset(model, data, robot)
+        self.posture.reset(model, data, robot)
+        self._legs = ~arm_joints(robot)
+
+    def observe(self, model, data, robot) -> np.ndarray:
+        return self.policy.observe(model, data, robot)
+
+    def act_batch(self, observations: np.ndarray) -> np.ndarray:
+        return self.policy.act_batch(observations)
+
+    def command_from_action(self, action, model, data, robot) -> PdCommand:
+        arms, legs = self.policy.command_from_action(action, model, data, robot), self.posture._command
+        return PdCommand(*(np.where(self._legs, getattr(legs, f), getattr(arms, f))
+                           for f in ("target_rad", "kp_nm_per_rad", "kd_nms_per_rad")))
+
+    def targets_and_gains(self, model, data, robot) -> PdCommand:
+        return self.command_from_action(self.act_batch(self.observe(model, data, robot)[None])[0], model, data, robot)
+
+
 def arm_joints(robot) -> np.ndarray:
     """[J] bool: the shoulder, elbow and wrist joints."""
     return np.array([any(w in name for w in ARM_WORDS) for name in robot.joint_names])
@@ -94,7 +125,19 @@ def _controller(spec: dict | str, k: int):
     arm = arm_joints(robot)
     kp = np.where(arm, spec["arm_kp_scale"], spec["leg_kp_scale"]) * kp0
     kd = np.where(arm, kd0, DAMPING_KD_NMS_PER_RAD)
-    return PostureController(np.asarray(spec["posture"]), np.asarray(spec["alpha"]), kp, kd)
+    posture = PostureController(np.asarray(spec["posture"]), np.asarray(spec["alpha"]), kp, kd)
+    return PolicyArmsPostureLegs(spec["policy_arms"], posture) if spec.get("policy_arms") else posture
+
+
+def jitter_state(robot, model, data, seed: int, joint_vel_rad_s: float, root_vel_m_s: float) -> None:
+    """Add U(-x, x) to every joint velocity and to the root's linear velocity (a velocity-only
+    jitter: positions, and so contacts and penetrations, stay as recorded), then mj_forward."""
+    import mujoco
+
+    rng = np.random.default_rng(seed)
+    data.qvel[robot.dof_adr] += rng.uniform(-joint_vel_rad_s, joint_vel_rad_s, len(robot.dof_adr))
+    data.qvel[:3] += rng.uniform(-root_vel_m_s, root_vel_m_s, 3)
+    mujoco.mj_forward(model, data)
 
 
 def run_task(task) -> list[tuple[float, float, float, bool]]:
@@ -105,6 +148,8 @@ def run_task(task) -> list[tuple[float, float, float, bool]]:
         reset_model(robot, scratch)
         apply_model_edits(robot, scratch, row["factors_json"], row["time_s"])
         data = restore_step(scratch, row["physics_state"], ed._data(k))
+        if row.get("jitter") is not None:
+            jitter_state(robot, scratch, data, *row["jitter"])
         fields = {name: getattr(scratch, name).copy() for name in TRIAL_MODEL_FIELDS}
         trials.append(ProtectiveTrial(base, data, _controller(spec, k), row["gain_scale"], fields))
     metrics = rollout_protective_episodes(robot, trials, batch=ed._WORKER["batch"])
@@ -122,6 +167,12 @@ def main(argv=None) -> int:
     parser.add_argument("--family", choices=("uniform", "arms-tucked"), default="uniform")
     parser.add_argument("--policy", default=str(Path(__file__).resolve().parents[1] / "policy/pretrained/policy.onnx"))
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--recheck", type=Path, default=None, metavar="FILE.npz",
+                        help="re-run a finished run's hindsight picks (its --out .npz) on jittered copies of "
+                             "the same states instead of searching (the winner's-curse check)")
+    parser.add_argument("--copies", type=int, default=3, help="--recheck: jittered copies per state")
+    parser.add_argument("--joint-vel-jitter", type=float, default=0.1, help="--recheck: U(-x, x) rad/s per joint")
+    parser.add_argument("--root-vel-jitter", type=float, default=0.02, help="--recheck: U(-x, x) m/s on the root")
     args = parser.parse_args(argv)
 
     init = open_init_states(args.init_dir)
@@ -133,6 +184,8 @@ def main(argv=None) -> int:
     policy_name = init.manifest["source"].get("policy", "ppo")
     robot = build_robot(NominalPolicy(policy_name).contract)        # for the joint ranges
     context = mp.get_context("fork")
+    if args.recheck is not None:
+        return recheck(args, rows, policy_name, context)
     with ProcessPoolExecutor(args.workers, mp_context=context, initializer=ed._init_worker,
                              initargs=(policy_name, None)) as pool:
         specs = ["damping", args.policy] + candidates(robot, args.candidates, args.seed, args.family)
@@ -195,6 +248,82 @@ def main(argv=None) -> int:
         args.out.write_text(json.dumps(report, indent=2))
         # Every trial: [state, strategy (damping, policy, postures...), (f_contact, tau, f_joint, illegal)].
         np.savez_compressed(args.out.with_suffix(".npz"), trials=out, strategies=json.dumps(specs))
+    return 0
+
+
+def _bootstrap_pct(d: np.ndarray, scale: float) -> tuple[float, float, float]:
+    rng = np.random.default_rng(0)
+    boot = [d[rng.integers(0, len(d), len(d))].mean() for _ in range(2000)]
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return 100 * d.mean() / scale, 100 * lo / scale, 100 * hi / scale
+
+
+def recheck(args, rows: list[dict], policy_name: str, context) -> int:
+    """The winner's-curse check of a finished run: its hindsight picks per state (the best posture,
+    the best clean one) and its best single posture, re-run unjittered (they must reproduce the
+    run's numbers) and on `--copies` copies of each state with velocity jitter (jitter_state),
+    each against damping mode on the same copy. A pick whose gain survives the jitter is a
+    property of the state, which a controller reading the state could learn; one that vanishes
+    was the luck of the best of K trials on a chaotic fall."""
+    saved = np.load(args.recheck)
+    trials, specs = saved["trials"], json.loads(str(saved["strategies"]))
+    f, illegal = trials[..., 0], trials[..., 3].astype(bool)
+    ok = np.flatnonzero(np.isfinite(f).all(axis=1))
+    posture, posture_illegal = f[ok, 2:], illegal[ok, 2:]
+    pick = np.argmin(posture, axis=1)
+    clean = np.where(posture_illegal, np.inf, posture)
+    has_clean = np.isfinite(clean).any(axis=1)
+    pick_clean = np.where(has_clean, np.argmin(clean, axis=1), pick)
+    best_single = int(np.argmin(posture.mean(axis=0)))
+    # Per state: (name, spec index) of what to re-run.
+    arms = {"damping": lambda i: 0, "policy": lambda i: 1, "best_single": lambda i: 2 + best_single,
+            "per_state_best": lambda i: 2 + pick[i], "per_state_best_clean": lambda i: 2 + pick_clean[i]}
+    copies = [None] + [(c, args.joint_vel_jitter, args.root_vel_jitter) for c in range(1, args.copies + 1)]
+    jobs = []                                       # (copy index, state position, arm name, row, spec)
+    for c, jitter in enumerate(copies):
+        for i, state in enumerate(ok):
+            row = {**rows[state], "jitter": None if jitter is None else (int(state) * 1000 + jitter[0], *jitter[1:])}
+            for name, index in arms.items():
+                jobs.append((c, i, name, row, specs[index(i)]))
+    tasks = [jobs[s: s + ed.TRIALS_PER_TASK] for s in range(0, len(jobs), ed.TRIALS_PER_TASK)]
+    with ProcessPoolExecutor(args.workers, mp_context=context, initializer=ed._init_worker,
+                             initargs=(policy_name, None)) as pool:
+        results = pool.map(run_task, [[(job[3], job[4]) for job in task] for task in tasks])
+        out = {}
+        for task, result in zip(tasks, results):
+            for (c, i, name, _, _), values in zip(task, result):
+                out[c, i, name] = values
+    n = len(ok)
+    fc = {(c, name): np.array([out[c, i, name][0] for i in range(n)]) for c in range(len(copies)) for name in arms}
+    ill = {(c, name): np.array([out[c, i, name][3] for i in range(n)]) for c in range(len(copies)) for name in arms}
+    stored = {name: np.array([f[ok[i], arms[name](i)] for i in range(n)]) for name in arms}
+    stored_ill = {name: np.array([illegal[ok[i], arms[name](i)] for i in range(n)]) for name in arms}
+    reproduced = all(np.array_equal(fc[0, name], stored[name], equal_nan=True) for name in arms)
+    print(f"{n} states, {args.copies} jittered copies each (joint velocities U(+-{args.joint_vel_jitter}) rad/s, "
+          f"root velocity U(+-{args.root_vel_jitter}) m/s); the unjittered re-run reproduces the search's "
+          f"numbers: {reproduced}")
+    report = {"states": n, "copies": args.copies, "joint_vel_jitter_rad_s": args.joint_vel_jitter,
+              "root_vel_jitter_m_s": args.root_vel_jitter, "reproduced": bool(reproduced), "arms": {}}
+    jittered = range(1, len(copies))
+    for name in arms:
+        # f_contact vs damping on the same copy, pooled over the copies (per state: the copies' mean).
+        d_search = stored[name] - stored["damping"]
+        d_jit = np.mean([fc[c, name] - fc[c, "damping"] for c in jittered], axis=0)
+        damping_jit = np.mean([fc[c, "damping"] for c in jittered])
+        s = _bootstrap_pct(d_search, stored["damping"].mean())
+        j = _bootstrap_pct(d_jit, damping_jit)
+        ill_jit = float(np.mean([ill[c, name] for c in jittered]))
+        print(f"{name:22s} search {s[0]:+6.1f}% [{s[1]:+.1f}, {s[2]:+.1f}] N_illegal {100 * stored_ill[name].mean():3.0f}%"
+              f"   jittered {j[0]:+6.1f}% [{j[1]:+.1f}, {j[2]:+.1f}] N_illegal {100 * ill_jit:3.0f}%")
+        report["arms"][name] = {"search_pct": s, "jittered_pct": j, "search_illegal": float(stored_ill[name].mean()),
+                                "jittered_illegal": ill_jit}
+    # Damping mode itself under jitter: how much a fall's peak moves with the jitter alone.
+    spread = np.mean([np.abs(fc[c, "damping"] - stored["damping"]) for c in jittered], axis=0)
+    print(f"damping mode's f_contact moves by {spread.mean():.0f} N on average under the jitter "
+          f"(median {np.median(spread):.0f} N; its mean {stored['damping'].mean():.0f} N)")
+    report["damping_jitter_abs_change_n"] = float(spread.mean())
+    if args.out:
+        args.out.write_text(json.dumps(report, indent=2))
     return 0
 
 
