@@ -427,6 +427,10 @@ def train_policy_cmd(
         help="Initial std of the actor's Gaussian action noise, in action units (x 0.25 rad of PD target; "
              "0.01..5). Used for a new actor and with --init-actor (an ONNX has no std); --resume keeps "
              "the checkpoint's."),
+    noise_correlation: float = typer.Option(
+        PPOConfig.noise_correlation, "--noise-correlation", min=0.0, max=0.99,
+        help="Correlation of the rollouts' action noise from one control step to the next (AR(1), "
+             "restarted each episode; 0..0.99, 0 = independent per step). Higher holds a perturbed posture longer."),
     critic_warmup: int = typer.Option(
         0, "--critic-warmup", min=0,
         help="First N iterations train the critic alone (the actor and its std frozen): for a fresh critic "
@@ -459,7 +463,7 @@ def train_policy_cmd(
                            backend=backend)
     result = run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes, env_config=env_config,
-                 ppo=PPOConfig(entropy_coef=entropy_coef, init_std=init_std), init_actor=init_actor,
+                 ppo=PPOConfig(entropy_coef=entropy_coef, init_std=init_std, noise_correlation=noise_correlation), init_actor=init_actor,
                  critic_warmup_iterations=critic_warmup)
     typer.echo(f"{result['run_dir']}: {result['iterations_done']} iterations, {result['env_steps']} env steps in "
                f"{result['wall_s']:.0f} s ({result['env_steps_per_s']:.0f}/s); actor: {result['onnx']}")

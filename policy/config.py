@@ -174,6 +174,17 @@ class PPOConfig:
     value_loss_coef: float = 1.0
     max_grad_norm: float = 1.0
     save_interval: int = 25
+    #: AR(1) correlation of the rollouts' action noise from one control step to the next, restarted
+    #: every episode (policy.exploration; 0 = rsl_rl's independent Gaussian noise). falldata's
+    #: lever, not the paper's.
+    noise_correlation: float = 0.0
+
+    def distribution_cfg(self, episode_steps: int) -> dict:
+        """The actor's output distribution: rsl_rl's Gaussian, or its correlated-noise variant."""
+        if self.noise_correlation == 0.0:
+            return {"class_name": "GaussianDistribution", "init_std": self.init_std}
+        return {"class_name": "policy.exploration:CorrelatedGaussianDistribution", "init_std": self.init_std,
+                "noise_correlation": self.noise_correlation, "reset_every": episode_steps}
 
     def train_cfg(self, num_steps_per_env: int, run_name: str = "") -> dict:
         """The rsl_rl OnPolicyRunner dict: actor reads obs group "policy", critic "critic"."""
@@ -193,7 +204,7 @@ class PPOConfig:
             "actor": {
                 "class_name": "MLPModel", "hidden_dims": list(self.actor_hidden), "activation": self.activation,
                 "obs_normalization": True,
-                "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": self.init_std},
+                "distribution_cfg": self.distribution_cfg(num_steps_per_env),
             },
             "critic": {
                 "class_name": "MLPModel", "hidden_dims": list(self.critic_hidden), "activation": self.activation,
