@@ -13,7 +13,8 @@
 # OUT_DIR needs predictor/, init_fit/, init_select/ (tau_finetune.sh's data step, without its
 # seed-20261218 held-out set).
 #   - train: `train-policy --init-actor` the shipped actor (a fresh critic), --noise-correlation
-#     RHO, seed 11, 128 envs on 2 workers, MINUTES (default 55);
+#     RHO, --init-std STD (default 0.5), seed SEED (default 11), 128 envs on 2 workers, MINUTES
+#     (default 55), into OUT_DIR/runs/RUN (default noise);
 #   - select: tau_continue.sh's rule, fixed before the run (scripts/pick_actor.py --illegal-gate
 #     --only-if-better), on the selection states;
 #   - data: a new held-out dataset, seed 20261225 (2,048 episodes, never generated before), and
@@ -22,11 +23,13 @@
 DEFAULT_STEPS="train select data heldout"
 . "$(dirname "$0")/finetune_steps.sh" "$@"
 RHO=${RHO:-0.95}
+STD=${STD:-0.5}
+RUN=${RUN:-noise}
 
 if has train; then
-  "$FD" train-policy --out "$OUT/runs/noise" --stage 2 --init "$OUT/init_fit" --init-actor "$SHIPPED" \
-    --init-std 0.5 --critic-warmup 50 --noise-correlation "$RHO" --envs 128 --workers 2 --iterations 5000 \
-    --max-minutes "${MINUTES:-55}" --seed 11 --entropy-coef 0 --reward-weight torque=-0.5 --reward-weight joint=-0.25 \
+  "$FD" train-policy --out "$OUT/runs/$RUN" --stage 2 --init "$OUT/init_fit" --init-actor "$SHIPPED" \
+    --init-std "$STD" --critic-warmup 50 --noise-correlation "$RHO" --envs 128 --workers 2 --iterations 5000 \
+    --max-minutes "${MINUTES:-55}" --seed "${SEED:-11}" --entropy-coef 0 --reward-weight torque=-0.5 --reward-weight joint=-0.25 \
     --reward-weight peak_torque=-3 --reward-weight protected_touch=-1
 fi
-gated_steps noise "$OUT/curve_select_noise" "$OUT/pick_noise.onnx" heldout6 20261225
+gated_steps "$RUN" "$OUT/curve_select_$RUN" "$OUT/pick_$RUN.onnx" heldout6 20261225
