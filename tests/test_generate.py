@@ -100,6 +100,24 @@ def test_same_seed_same_data_regardless_of_workers_and_resume(reference, tmp_pat
                             progress=False).new_episodes == 0
 
 
+def test_a_dataset_from_another_mujoco_is_neither_resumed_nor_resimulated(reference, tmp_path):
+    import mujoco
+    import shutil
+
+    from falldata.resimulate import Resimulator
+
+    manifest = json.loads((reference / "meta/falldata.json").read_text())
+    assert manifest["sim"]["mujoco_version"] == mujoco.__version__
+    other = tmp_path / "other_build"
+    shutil.copytree(reference, other)
+    manifest["sim"]["mujoco_version"] = "0.0.1"
+    (other / "meta/falldata.json").write_text(json.dumps(manifest))
+    with pytest.raises(FalldataError, match="simulated on MuJoCo 0.0.1"):
+        generate_dataset(other, episodes=EPISODES + 2, seed=3, workers=1, episodes_per_shard=SHARD, progress=False)
+    with pytest.raises(FalldataError, match="cannot be re-simulated: .*MuJoCo 0.0.1"):
+        Resimulator(open_dataset(other))
+
+
 def test_other_seed_differs_and_other_config_is_refused(reference, tmp_path):
     with pytest.raises(FalldataError, match="another config"):
         generate_dataset(reference, episodes=EPISODES, seed=4, workers=1, episodes_per_shard=SHARD, progress=False)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import mujoco
 import numpy as np
 import pyarrow as pa
 
@@ -77,12 +78,28 @@ def falldata_json(config: GenerateConfig, policy: PolicyContract, robot: RobotMo
             "recovered": "no non-foot contact", "invalid": "simulation diverged (invalid_reason)",
             "confirmation": config.to_json()["fall"],
         },
-        "sim": {"sim_dt_s": SIM_DT_S, "substeps": SUBSTEPS, "control_dt_s": CONTROL_DT_S, "fps": FPS},
+        "sim": {"sim_dt_s": SIM_DT_S, "substeps": SUBSTEPS, "control_dt_s": CONTROL_DT_S, "fps": FPS,
+                "mujoco_version": mujoco.__version__},
         "factor_names": list(FACTOR_NAMES),
         "units": {name: f.unit for name, f in features.items()},
         "totals": totals(shards),
         "shards": shards,
     }
+
+
+def physics_build_problem(manifest: dict) -> str | None:
+    """Why this MuJoCo cannot add to or re-simulate a dataset's episodes, or None.
+
+    The same seed and config give the same trajectories only on the same MuJoCo build: another
+    release changes contacts and solver details, so resuming would mix physics and re-simulated
+    episodes would not match their recorded frames. Manifests written before the version was
+    recorded (no `sim.mujoco_version`) are taken as they are.
+    """
+    recorded = manifest.get("sim", {}).get("mujoco_version")
+    if recorded is None or recorded == mujoco.__version__:
+        return None
+    return (f"its episodes were simulated on MuJoCo {recorded} and this is MuJoCo {mujoco.__version__}, "
+            f"which gives other trajectories for the same seed; install mujoco=={recorded} or use a new directory")
 
 
 def shard_problem(storage: Storage, entry: dict, stats_keys: set[str] | None = None) -> tuple[str, str] | None:

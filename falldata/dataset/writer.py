@@ -21,7 +21,9 @@ from falldata import __version__
 from falldata.dataset.layout import (
     INFO_PATH, MANIFEST_PATH, STATS_PATH, TASK, TASKS_PATH, parquet_bytes, shard_files, shard_location,
 )
-from falldata.dataset.manifest import aggregate_stats, falldata_json, info_json, shard_problem, tasks_parquet, totals
+from falldata.dataset.manifest import (
+    aggregate_stats, falldata_json, info_json, physics_build_problem, shard_problem, tasks_parquet, totals,
+)
 from falldata.dataset.storage import Storage
 from falldata.errors import FalldataError
 from falldata.sim.factors import FACTOR_NAMES
@@ -276,6 +278,9 @@ class DatasetWriter:
                 f"{storage.display} was written with another config (hash {manifest.get('config_hash')} != "
                 f"{config_hash}); use a new directory or the same options"
             )
+        problem = physics_build_problem(manifest)
+        if problem is not None:
+            raise FalldataError(f"{storage.display} cannot be resumed: {problem}")
         return manifest
 
     def _resume(self, manifest: dict) -> bool:
