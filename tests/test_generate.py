@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import polars as pl
 import pyarrow.dataset as pads
@@ -22,6 +24,7 @@ from falldata.dataset.reader import open_dataset
 from falldata.dataset.validate import validate_dataset
 from falldata.errors import FalldataError
 from falldata.generate import generate_dataset
+from falldata.resimulate import Resimulator
 
 EPISODES = 4
 SHARD = 2
@@ -101,11 +104,6 @@ def test_same_seed_same_data_regardless_of_workers_and_resume(reference, tmp_pat
 
 
 def test_a_dataset_from_another_mujoco_is_neither_resumed_nor_resimulated(reference, tmp_path):
-    import mujoco
-    import shutil
-
-    from falldata.resimulate import Resimulator
-
     manifest = json.loads((reference / "meta/falldata.json").read_text())
     assert manifest["sim"]["mujoco_version"] == mujoco.__version__
     other = tmp_path / "other_build"
