@@ -83,6 +83,12 @@ class RewardWeights:
     #: of the 7.8 kg torso link, gets the torso's 77 N: a head resting on the ground, or a
     #: hand brushing it, costs r_contact little or nothing. 0 = off (the default).
     protected_touch: float = 0.0
+    #: falldata's addition: per protected part, how far it is inside RewardConfig.clearance_margin_m
+    #: of the floor (0 at the margin, 1 on the floor; MuJoCo's signed distance of the part's geom
+    #: to the floor plane). protected_touch and r_contact only speak once a part has touched; this
+    #: term already grows while a hand or the head is on its way down, so the policy can learn
+    #: which motion keeps it off before the strike. 0 = off (the default).
+    protected_clearance: float = 0.0
 
 
 def reward_weights(overrides: dict[str, float], base: RewardWeights = RewardWeights()) -> RewardWeights:
@@ -115,6 +121,9 @@ class RewardConfig:
     #: motors' rating (G1 actuatorfrcrange), the joints that carry eval-damage's tau peaks.
     peak_torque_threshold_nm: float = 50.0
     torque_unit_nm: float = 100.0                  # peak_torque is penalised per 100 N*m
+    #: protected_clearance grows from 0 at this floor gap (m) to 1 at contact: about 2 control
+    #: steps of a hand falling at 2-3 m/s.
+    clearance_margin_m: float = 0.1
     soft_limit_fraction: float = 0.95              # joint_limit penalises beyond this share of the range
     #: The step reward is clipped below at -clip_per_step: a solver artifact (a one-step
     #: force spike of many kN) must not swamp the value function's scale.

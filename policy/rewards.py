@@ -2,8 +2,9 @@
 
 r_total = r_impact + r_regulation, r_impact = w_c r_contact + w_j r_joint + w_e r_torque,
 plus three terms of falldata's own: r_peak_contact and r_peak_torque (the unweighted largest
-part force and joint torque, what eval-damage's f_contact and tau measure) and r_protected_touch
-(how many protected parts touch, what N_illegal counts); see config.RewardWeights for why.
+part force and joint torque, what eval-damage's f_contact and tau measure), r_protected_touch
+(how many protected parts touch, what N_illegal counts) and r_protected_clearance (how close to the
+floor they are); see config.RewardWeights for why.
 Every term returns a penalty >= 0 per env; the (negative) weights are
 config.RewardWeights. Impact terms are measured after every 5 ms sim step from
 falldata.damage.metrics's per-step quantities and the control step keeps the largest of its 4
@@ -43,6 +44,7 @@ class RewardSpec:
     peak_force_threshold_n: float
     peak_torque_threshold_nm: float
     torque_unit_nm: float
+    clearance_margin_m: float
 
 
 def reward_spec(layout: DamageLayout, parts: ContactParts, config: RewardConfig) -> RewardSpec:
@@ -50,7 +52,8 @@ def reward_spec(layout: DamageLayout, parts: ContactParts, config: RewardConfig)
     mid, half = 0.5 * (low + high), 0.5 * (high - low) * config.soft_limit_fraction
     return RewardSpec(parts, layout, np.full(len(layout.link_body_ids), config.joint_force_threshold_n),
                       mid - half, mid + half, config.contact_alpha, config.force_unit_n,
-                      config.peak_force_threshold_n, config.peak_torque_threshold_nm, config.torque_unit_nm)
+                      config.peak_force_threshold_n, config.peak_torque_threshold_nm, config.torque_unit_nm,
+                      config.clearance_margin_m)
 
 
 # -- what a sim step gives ---------------------------------------------------------------------
@@ -62,6 +65,9 @@ class SubstepSample:
     part_active: np.ndarray         # [P] bool, in contact
     joint_reaction_n: np.ndarray    # [L]
     joint_torque_nm: np.ndarray     # [J] constraint load torque
+    #: [P] each part's signed distance to the floor plane (m, +inf where not measured); None where
+    #: the model has no floor-gap sensors (RobotModel.geom_floor_gap_adr).
+    floor_gap_m: np.ndarray | None = None
 
 
 def part_forces(contacts, model: mujoco.MjModel, n: int, spec: RewardSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -96,9 +102,11 @@ def touch_substep_samples(touch: PartTouch, sensordata: np.ndarray, qfrc_constra
     [S, n, nsensordata] (part forces from the touch sensors), qfrc_constraint [S, n, nv] and
     cfrc_int [S, n, nbody, 6]; the same quantities as measure_captured_substeps from the contact list."""
     force, active = touch.forces(sensordata)
+    gaps = touch.floor_gaps(sensordata)
     reaction = joint_reaction_forces_from_cfrc(cfrc_int, spec.layout)
     torque = qfrc_constraint[:, :, spec.layout.dof_adr]
-    return [SubstepSample(force[s], active[s], reaction[s], torque[s]) for s in range(len(sensordata))]
+    return [SubstepSample(force[s], active[s], reaction[s], torque[s], None if gaps is None else gaps[s])
+            for s in range(len(sensordata))]
 
 
 def measure_captured_substeps(model: mujoco.MjModel, steps: Sequence[CapturedStep], spec: RewardSpec) -> SubstepSample:
@@ -127,6 +135,14 @@ def r_peak_contact(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
 def r_protected_touch(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
     """number of protected parts (head, hands) in contact, however light (not in the paper)."""
     return (s.part_active & spec.parts.protected).sum(axis=-1).astype(np.float64)[()]
+
+
+def r_protected_clearance(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
+    """sum over protected parts of [1 - floor gap / margin] clipped to [0, 1] (not in the paper)."""
+    if s.floor_gap_m is None:
+        return np.zeros(s.part_active.shape[:-1])[()]
+    inside = np.clip(1.0 - s.floor_gap_m / spec.clearance_margin_m, 0.0, 1.0)    # +inf gap -> 0
+    return np.where(spec.parts.protected, inside, 0.0).sum(axis=-1)[()]
 
 
 def r_joint(s: SubstepSample, spec: RewardSpec) -> np.ndarray:
@@ -179,7 +195,7 @@ def r_action_rate(c: ControlSample, spec: RewardSpec) -> np.ndarray:
 
 IMPACT_TERMS: dict[str, Callable[[SubstepSample, RewardSpec], np.ndarray]] = {
     "contact": r_contact, "joint": r_joint, "torque": r_torque, "peak_contact": r_peak_contact,
-    "peak_torque": r_peak_torque, "protected_touch": r_protected_touch,
+    "peak_torque": r_peak_torque, "protected_touch": r_protected_touch, "protected_clearance": r_protected_clearance,
 }
 REGULATION_TERMS: dict[str, Callable[[ControlSample, RewardSpec], np.ndarray]] = {
     "joint_limit": r_joint_limit, "joint_vel": r_joint_vel, "joint_acc": r_joint_acc, "action_rate": r_action_rate,

@@ -62,6 +62,10 @@ class WarpFallEnv(FallEnv):
     """FallEnv on MuJoCo Warp: `num_envs` worlds of one device-side model."""
 
     def __init__(self, config: EnvConfig, pool: InitPool, robot: RobotModel, warp: WarpConfig = WarpConfig()):
+        if config.reward.weights.protected_clearance != 0.0:
+            # Its floor gaps come from sensordata, which this engine does not bring back per substep.
+            raise FalldataError("the protected_clearance reward term runs on the CPU backend only; "
+                                "train with --backend cpu or without that weight")
         self.warp_config = warp
         super().__init__(config, warp_pool(pool), robot)
 

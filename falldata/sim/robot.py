@@ -96,6 +96,9 @@ class RobotModel:
     geom_touch_adr: dict[int, np.ndarray] = field(default_factory=dict)
     #: With `touch_sensors`: found + force of the strongest contact between two robot links, [4].
     self_contact_adr: np.ndarray | None = None
+    #: With `touch_sensors` and a FLOOR_GEOM in the scene: each protected geom's signed distance to
+    #: the floor plane (m, capped at FLOOR_GAP_CUTOFF_M), {geom id: sensordata address}.
+    geom_floor_gap_adr: dict[int, int] = field(default_factory=dict)
 
     @property
     def n_joints(self) -> int:
@@ -201,9 +204,17 @@ def _add_ground_contact_sensor(spec: mujoco.MjSpec, name: str, objtype, objname:
     )
 
 
+#: The scene's ground plane (the Menagerie scene's, and the protective stages').
+FLOOR_GEOM = "floor"
+#: Floor-gap sensors report distances up to this (m); beyond it they read this value.
+FLOOR_GAP_CUTOFF_M = 0.5
+
+
 def _add_touch_sensors(spec: mujoco.MjSpec, body_names, protected_geoms) -> None:
     """Contact count and net force of all contacts of each body and protected geom (dim 4): with
-    no reference object a sensor matches contacts with anything, other robot links included."""
+    no reference object a sensor matches contacts with anything, other robot links included.
+    With a FLOOR_GEOM, also each protected geom's signed distance to it (dim 1; MuJoCo's
+    collision distance of the geom's convex hull, computed in C every step like the contacts)."""
     def add(name: str, objtype, objname: str) -> None:
         spec.add_sensor(name=name, type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=objtype, objname=objname,
                         intprm=[_contact_dataspec("found force"), 3, 1])
@@ -218,6 +229,12 @@ def _add_touch_sensors(spec: mujoco.MjSpec, body_names, protected_geoms) -> None
     spec.add_sensor(name="self_contact_max", type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=mujoco.mjtObj.mjOBJ_XBODY,
                     objname=root, reftype=mujoco.mjtObj.mjOBJ_XBODY, refname=root,
                     intprm=[_contact_dataspec("found force"), 2, 1])     # reduce = max force, 1 slot
+    if any(g.name == FLOOR_GEOM for g in spec.geoms):
+        for geoms in protected_geoms.values():
+            for geom in geoms:
+                spec.add_sensor(name=f"floorgap_{geom}", type=mujoco.mjtSensor.mjSENS_GEOMDIST,
+                                objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=geom,
+                                reftype=mujoco.mjtObj.mjOBJ_GEOM, refname=FLOOR_GEOM, cutoff=FLOOR_GAP_CUTOFF_M)
 
 
 def _add_sensors(spec: mujoco.MjSpec, body_names, protected_geoms, joint_names) -> None:
@@ -349,4 +366,7 @@ def _compile_robot(policy: PolicyContract, xml_path: Path, touch_sensors: bool =
         geom_touch_adr={mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g): sensor_adr(f"touchg_{g}", 4)
                         for geoms in protected.values() for g in geoms} if touch_sensors else {},
         self_contact_adr=sensor_adr("self_contact_max", 4) if touch_sensors else None,
+        geom_floor_gap_adr={mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g): int(sensor_adr(f"floorgap_{g}", 1)[0])
+                            for geoms in protected.values() for g in geoms
+                            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, f"floorgap_{g}") >= 0},
     )

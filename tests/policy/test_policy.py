@@ -30,7 +30,7 @@ from policy.observations import CRITIC_DIM
 from policy.randomization import restitution_to_damping_ratio
 from policy.rewards import (
     GRAVITY_M_S2, ControlSample, SubstepSample, measure_substep, r_action_rate, r_contact, r_joint,
-    r_joint_acc, r_joint_limit, r_joint_vel, r_peak_contact, r_peak_torque, r_protected_touch, r_torque, reward_spec,
+    r_joint_acc, r_joint_limit, r_joint_vel, r_peak_contact, r_peak_torque, r_protected_clearance, r_protected_touch, r_torque, reward_spec,
 )
 from policy.scene import capsule_scene_with_floor_pairs, stage_robot
 from policy.vulnerability import contact_parts
@@ -161,6 +161,64 @@ def test_protected_touch_counts_the_protected_parts_in_contact_however_light(box
     both = np.stack([s.part_active, np.zeros_like(s.part_active)])
     np.testing.assert_array_equal(r_protected_touch(SubstepSample(np.stack([light, light]), both, s.joint_reaction_n,
                                                                   s.joint_torque_nm), spec), [1.0, 0.0])
+
+
+def test_protected_clearance_grows_from_the_margin_to_the_floor_on_protected_parts_only(boxes):
+    _, _, parts, spec = boxes
+    assert spec.clearance_margin_m == 0.1
+    i = {n: k for k, n in enumerate(parts.names)}
+    idle = np.zeros(len(parts.names), bool)
+
+    def clearance(head_gap_m, crate_gap_m=0.0):
+        gaps = np.full(len(parts.names), np.inf)
+        gaps[i["head"]], gaps[i["crate"]] = head_gap_m, crate_gap_m      # the crate is not protected
+        return r_protected_clearance(SubstepSample(np.zeros(len(gaps)), idle, np.zeros(1), np.zeros(1), gaps), spec)
+
+    assert clearance(0.25) == 0.0 and clearance(0.1) == 0.0
+    assert clearance(0.05) == pytest.approx(0.5)
+    assert clearance(0.0) == 1.0 and clearance(-0.01) == 1.0             # penetrating: capped at 1
+    assert r_protected_clearance(SubstepSample(np.zeros(3), idle, np.zeros(1), np.zeros(1)), spec) == 0.0
+
+
+def test_floor_gap_sensors_measure_the_protected_geoms_distance_to_the_floor():
+    """The mesh G1's head and hands: MuJoCo's geom distance to the floor, moving one for one with
+    the robot, capped at the cutoff; and a protected part in contact is at the floor (gap ~0)."""
+    from falldata.sim.robot import FLOOR_GAP_CUTOFF_M
+    from policy.vulnerability import PartTouch
+
+    robot = stage_robot(2)
+    model = robot.model
+    assert len(robot.geom_floor_gap_adr) == 3
+    floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    assert all(data.sensordata[a] == FLOOR_GAP_CUTOFF_M for a in robot.geom_floor_gap_adr.values())   # standing
+    hand = next(g for g in robot.geom_floor_gap_adr if "left_wrist" in model.geom(g).name)
+    for drop_m in (0.65, 0.7, 0.75):
+        data.qpos[2] = model.qpos0[2] - drop_m
+        mujoco.mj_forward(model, data)
+        gap = data.sensordata[robot.geom_floor_gap_adr[hand]]
+        assert gap == pytest.approx(mujoco.mj_geomDistance(model, data, hand, floor, 1.0, None), abs=1e-9)
+        assert gap == pytest.approx(data.geom_xpos[hand, 2] - 0.0307, abs=0.003)   # the hand's lowest point
+    parts = stage_env_parts(robot)
+    touch = PartTouch.from_robot(robot, parts)
+    gaps = touch.floor_gaps(data.sensordata[None])[0]
+    assert np.isfinite(gaps[parts.protected]).all() and np.isinf(gaps[~parts.protected]).all()
+    assert gaps[parts.names.index("left_wrist_yaw_link")] == data.sensordata[robot.geom_floor_gap_adr[hand]]
+    # Lowered into the floor: the hands penetrate (negative gap) and the clearance term is 1 on each.
+    data.qpos[2] = model.qpos0[2] - 0.88            # a geometric check: the pelvis is in the floor too
+    mujoco.mj_forward(model, data)
+    gaps = touch.floor_gaps(data.sensordata)
+    hands = [parts.names.index(f"{side}_wrist_yaw_link") for side in ("left", "right")]
+    assert (gaps[hands] < 0).all()
+    spec = reward_spec(DamageLayout.from_robot(robot), parts, RewardConfig())
+    sample = SubstepSample(np.zeros(len(gaps)), np.zeros(len(gaps), bool), np.zeros(1), np.zeros(1), gaps)
+    assert r_protected_clearance(sample, spec) == pytest.approx(2.0 + max(0.0, 1 - gaps[parts.names.index("head_link")] / 0.1))
+
+
+def stage_env_parts(robot):
+    layout = DamageLayout.from_robot(robot)
+    return contact_parts(robot.model, layout, RewardConfig().vulnerability_file)
 
 
 def test_impact_of_a_dropped_box_is_penalised(boxes):
