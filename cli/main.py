@@ -435,6 +435,11 @@ def train_policy_cmd(
         0, "--critic-warmup", min=0,
         help="First N iterations train the critic alone (the actor and its std frozen): for a fresh critic "
              "under --init-actor. Counted in --iterations."),
+    actor_start_lr: Optional[float] = typer.Option(
+        None, "--actor-start-lr", min=1e-6, max=1e-2,
+        help="Learning rate (Adam) that PPO's adaptive schedule starts from when the actor first trains "
+             "(after --critic-warmup; 1e-6..1e-2). Default: the schedule's 1e-3. For --init-actor: fresh Adam "
+             "moments move every weight by about this much in the first steps."),
     backend: str = typer.Option(
         ENV.backend, "--backend",
         help="Physics: cpu (MuJoCo on CPU threads) or warp (MuJoCo Warp on the GPU when there is one, "
@@ -463,7 +468,8 @@ def train_policy_cmd(
                            backend=backend)
     result = run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes, env_config=env_config,
-                 ppo=PPOConfig(entropy_coef=entropy_coef, init_std=init_std, noise_correlation=noise_correlation), init_actor=init_actor,
+                 ppo=PPOConfig(entropy_coef=entropy_coef, init_std=init_std, noise_correlation=noise_correlation,
+                               actor_start_lr=actor_start_lr), init_actor=init_actor,
                  critic_warmup_iterations=critic_warmup)
     typer.echo(f"{result['run_dir']}: {result['iterations_done']} iterations, {result['env_steps']} env steps in "
                f"{result['wall_s']:.0f} s ({result['env_steps_per_s']:.0f}/s); actor: {result['onnx']}")

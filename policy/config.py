@@ -187,6 +187,12 @@ class PPOConfig:
     #: every episode (policy.exploration; 0 = rsl_rl's independent Gaussian noise). falldata's
     #: lever, not the paper's.
     noise_correlation: float = 0.0
+    #: Learning rate the adaptive schedule restarts from when the actor first trains (after the
+    #: critic warm-up, or at once); None keeps `learning_rate`. A fine-tuned actor gets fresh Adam
+    #: moments, whose first steps move every weight by about the learning rate whatever its
+    #: gradient: at 1e-3 the schedule saw a KL past 2 x desired_kl within the first iteration and fell
+    #: to its 1e-5 floor (policy/pretrained/README.md). falldata's lever, not the paper's.
+    actor_start_lr: float | None = None
 
     def distribution_cfg(self, episode_steps: int) -> dict:
         """The actor's output distribution: rsl_rl's Gaussian, or its correlated-noise variant."""

@@ -35,6 +35,13 @@ def set_actor_trainable(actor: torch.nn.Module, trainable: bool) -> None:
         parameter.requires_grad_(trainable)
 
 
+def set_learning_rate(alg, learning_rate: float) -> None:
+    """Set rsl_rl PPO's current learning rate (its adaptive schedule goes on from there)."""
+    alg.learning_rate = learning_rate
+    for group in alg.optimizer.param_groups:
+        group["lr"] = learning_rate
+
+
 def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, resume: Path | None = None,
                  iterations: int = 100, num_envs: int = 64, seed: int = 0, env_config: EnvConfig | None = None,
                  ppo: PPOConfig = PPOConfig(), workers: int = 1, max_minutes: float | None = None,
@@ -47,7 +54,8 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
     `critic_warmup_iterations`: for the run's first iterations only the critic learns (the actor's
     weights and action std are frozen, so PPO's adaptive learning rate stays where it is), so
     that a fresh critic's first, poor advantages (--init-actor) do not move the actor. Counted in
-    `iterations` and in the curve's env steps.
+    `iterations` and in the curve's env steps. `ppo.actor_start_lr`, if set, is the learning rate
+    when the actor first trains.
     """
     from rsl_rl.runners import OnPolicyRunner
 
@@ -87,6 +95,7 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
     (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=str))
     start = time.time()
     done_iterations = 0
+    actor_trained = False
     chunk = max(1, min(iterations, ppo.save_interval))
     while done_iterations < iterations:      # rsl_rl's learn() in chunks: max_minutes, and one ONNX per chunk
         n = min(chunk, iterations - done_iterations)
@@ -94,6 +103,9 @@ def train_policy(out_dir: Path, stage: int = 1, init_dir: Path | None = None, re
         if warming_up:
             n = min(n, critic_warmup_iterations - done_iterations)      # the warm-up ends on a chunk boundary
         set_actor_trainable(runner.alg.get_policy(), not warming_up)
+        if not warming_up and not actor_trained and ppo.actor_start_lr is not None:
+            set_learning_rate(runner.alg, ppo.actor_start_lr)
+        actor_trained = actor_trained or not warming_up
         runner.learn(n)
         runner.current_learning_iteration += 1
         done_iterations += n

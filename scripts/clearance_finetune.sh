@@ -16,7 +16,8 @@
 # seed-20261218 held-out set).
 #   - train: `train-policy --init-actor` the shipped actor (a fresh critic), --reward-weight
 #     protected_clearance=WEIGHT (default -1), seed SEED (default 13), 128 envs on 2 workers,
-#     MINUTES (default 45), into OUT_DIR/runs/RUN (default clearance);
+#     MINUTES (default 45), into OUT_DIR/runs/RUN (default clearance); ACTOR_LR, if set, is
+#     --actor-start-lr (the learning rate when the actor first trains, after the warm-up);
 #   - select: tau_continue.sh's rule, fixed before the run (scripts/pick_actor.py --illegal-gate
 #     --only-if-better), on the selection states;
 #   - data: a new held-out dataset, seed 20261225 (2,048 episodes, never generated: noise_finetune.sh
@@ -25,11 +26,13 @@
 DEFAULT_STEPS="train select data heldout"
 . "$(dirname "$0")/finetune_steps.sh" "$@"
 RUN=${RUN:-clearance}
+LR_FLAG=()
+[[ -n "${ACTOR_LR:-}" ]] && LR_FLAG=(--actor-start-lr "$ACTOR_LR")
 
 if has train; then
   "$FD" train-policy --out "$OUT/runs/$RUN" --stage 2 --init "$OUT/init_fit" --init-actor "$SHIPPED" \
     --init-std 0.5 --critic-warmup 50 --envs 128 --workers 2 --iterations 5000 \
     --max-minutes "${MINUTES:-45}" --seed "${SEED:-13}" --entropy-coef 0 --reward-weight torque=-0.5 --reward-weight joint=-0.25 \
-    --reward-weight peak_torque=-3 --reward-weight protected_touch=-1 --reward-weight protected_clearance="${WEIGHT:--1}"
+    --reward-weight peak_torque=-3 --reward-weight protected_touch=-1 --reward-weight protected_clearance="${WEIGHT:--1}" "${LR_FLAG[@]}"
 fi
 gated_steps "$RUN" "$OUT/curve_select_$RUN" "$OUT/pick_$RUN.onnx" heldout7 20261225

@@ -712,3 +712,26 @@ def test_critic_warmup_keeps_the_actor_fixed_then_trains_it(tmp_path):
     assert not np.array_equal(after_one_ppo_step["mlp.0.weight"], start["mlp.0.weight"])
     with pytest.raises(FalldataError, match="warm-up"):
         train_policy(tmp_path / "bad", stage=1, iterations=1, num_envs=2, critic_warmup_iterations=1)
+
+
+def test_actor_start_lr_sets_the_first_actor_steps_size_after_the_warmup(tmp_path):
+    """Adam's first step moves each weight by about the learning rate whatever the gradient: with one
+    update per iteration, the actor after the warm-up and one PPO step differs from the start by at
+    most actor_start_lr per weight, and by about 1e-3 (the schedule's start) without it."""
+    import onnx
+
+    from policy.train import CURVE_DIR, train_policy
+
+    first = train_policy(tmp_path / "first", stage=1, iterations=1, num_envs=2, env_config=quiet_config())
+    w = lambda p: {i.name: onnx.numpy_helper.to_array(i) for i in onnx.load(str(p)).graph.initializer}  # noqa: E731
+    start = w(first["onnx"])
+
+    def largest_step(name: str, **kw) -> float:
+        ppo = PPOConfig(save_interval=1, num_learning_epochs=1, num_mini_batches=1, **kw)
+        run = train_policy(tmp_path / name, stage=1, iterations=2, num_envs=2, env_config=quiet_config(), ppo=ppo,
+                           init_actor=Path(first["onnx"]), critic_warmup_iterations=1)
+        after = w(sorted((Path(run["run_dir"]) / CURVE_DIR).glob("policy_*.onnx"))[1])
+        return max(float(np.abs(after[k] - start[k]).max()) for k in start if k.startswith("mlp."))
+
+    assert 0.0 < largest_step("slow", actor_start_lr=1e-6) <= 1.01e-6
+    assert 0.5e-3 < largest_step("default") <= 1.01e-3
