@@ -435,6 +435,10 @@ def train_policy_cmd(
         0, "--critic-warmup", min=0,
         help="First N iterations train the critic alone (the actor and its std frozen): for a fresh critic "
              "under --init-actor. Counted in --iterations."),
+    reward_scale: float = typer.Option(
+        ENV.reward.scale, "--reward-scale", min=1e-4, max=1.0,
+        help="Factor on the step reward PPO sees (1e-4..1; 1 = the paper's scale, 0.02 = Isaac Lab's and "
+             "mjlab's x control dt). The logged /reward/* terms stay unscaled."),
     actor_start_lr: Optional[float] = typer.Option(
         None, "--actor-start-lr", min=1e-6, max=1e-2,
         help="Learning rate (Adam) that PPO's adaptive schedule starts from when the actor first trains "
@@ -464,7 +468,7 @@ def train_policy_cmd(
     if backend not in ("cpu", "warp"):
         fail(f"--backend must be cpu or warp, got {backend!r}")
     env_config = EnvConfig(leg_waist_kd_nms_per_rad=leg_waist_kd, leg_waist_kp_scale=leg_waist_kp_scale,
-                           reward=replace(ENV.reward, weights=weights),
+                           reward=replace(ENV.reward, weights=weights, scale=reward_scale),
                            backend=backend)
     result = run(train_policy, out, stage=stage, init_dir=init_dir, resume=resume, iterations=iterations,
                  num_envs=num_envs, seed=seed, workers=workers, max_minutes=max_minutes, env_config=env_config,

@@ -128,6 +128,11 @@ class RewardConfig:
     #: The step reward is clipped below at -clip_per_step: a solver artifact (a one-step
     #: force spike of many kN) must not swamp the value function's scale.
     clip_per_step: float = 200.0
+    #: PPO sees the clipped step reward times this. 1 is the paper's scale (episode returns of
+    #: -100 to -300); Isaac Lab and mjlab multiply every term by the control step (0.02 s). rsl_rl
+    #: normalises advantages, so the actor's update barely depends on it, but its clipped value loss
+    #: lets a value move at most clip_param (0.2) from the rollout's per iteration. falldata's lever.
+    scale: float = 1.0
     vulnerability_file: Path = POLICY_DIR / "vulnerability.toml"
 
 

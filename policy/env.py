@@ -332,7 +332,7 @@ class FallEnv:
     def step(self, actions: torch.Tensor):
         self._step_all(self.bounded_action(actions.detach().cpu().numpy()))
         terms = self.penalties * self.weights                       # [N, terms], <= 0
-        rewards = np.maximum(terms.sum(axis=1), -self.config.reward.clip_per_step)
+        rewards = np.maximum(terms.sum(axis=1), -self.config.reward.clip_per_step) * self.config.reward.scale
         self.episode_length_buf += 1
         done = (self.episode_length_buf.numpy() >= self.max_episode_length) | self.diverged
         log = {f"/reward/{name}": float(terms[:, i].mean()) for i, name in enumerate(REWARD_TERMS)}

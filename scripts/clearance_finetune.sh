@@ -17,7 +17,8 @@
 #   - train: `train-policy --init-actor` the shipped actor (a fresh critic), --reward-weight
 #     protected_clearance=WEIGHT (default -1), seed SEED (default 13), 128 envs on 2 workers,
 #     MINUTES (default 45), into OUT_DIR/runs/RUN (default clearance); ACTOR_LR, if set, is
-#     --actor-start-lr (the learning rate when the actor first trains, after the warm-up);
+#     --actor-start-lr (the learning rate when the actor first trains, after the warm-up), and
+#     REWARD_SCALE, if set, --reward-scale (the factor on the step reward PPO sees);
 #   - select: tau_continue.sh's rule, fixed before the run (scripts/pick_actor.py --illegal-gate
 #     --only-if-better), on the selection states;
 #   - data: a new held-out dataset, seed 20261225 (2,048 episodes, never generated: noise_finetune.sh
@@ -28,6 +29,7 @@ DEFAULT_STEPS="train select data heldout"
 RUN=${RUN:-clearance}
 LR_FLAG=()
 [[ -n "${ACTOR_LR:-}" ]] && LR_FLAG=(--actor-start-lr "$ACTOR_LR")
+[[ -n "${REWARD_SCALE:-}" ]] && LR_FLAG+=(--reward-scale "$REWARD_SCALE")
 
 if has train; then
   "$FD" train-policy --out "$OUT/runs/$RUN" --stage 2 --init "$OUT/init_fit" --init-actor "$SHIPPED" \

@@ -735,3 +735,19 @@ def test_actor_start_lr_sets_the_first_actor_steps_size_after_the_warmup(tmp_pat
 
     assert 0.0 < largest_step("slow", actor_start_lr=1e-6) <= 1.01e-6
     assert 0.5e-3 < largest_step("default") <= 1.01e-3
+
+
+def test_reward_scale_multiplies_the_step_reward_ppo_sees_and_leaves_the_logged_terms(capsule_robot, pool):
+    actions = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, (10, 2, 29)), dtype=torch.float32)
+
+    def rollout(scale: float):
+        env = FallEnv(replace(quiet_config(), reward=RewardConfig(scale=scale)), pool, capsule_robot)
+        steps = [env.step(a) for a in actions]
+        env.close()
+        return np.stack([r.numpy() for _, r, _, _ in steps]), [e["log"]["/reward/peak_contact"] for *_, e in steps]
+
+    full, full_log = rollout(1.0)
+    scaled, scaled_log = rollout(0.02)
+    assert (full < 0).any()
+    np.testing.assert_allclose(scaled, 0.02 * full, rtol=1e-5)
+    assert scaled_log == full_log
