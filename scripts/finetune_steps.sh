@@ -13,7 +13,7 @@ SHIPPED=${SHIPPED:-policy/pretrained/policy.onnx}
 has() { [[ " $STEPS " == *" $1 "* ]]; }
 
 # select_pick RUN CURVE_DIR PICK_ONNX [pick_actor.py flags]: every third save interval's actor of
-# runs/RUN (and its last), with the shipped actor as the curve's first row, on the selection
+# runs/RUN (every EVERY-th, if set; and its last), with the shipped actor as the curve's first row, on the selection
 # states against damping mode; then the fixed rule of scripts/pick_actor.py. When the rule
 # picks nothing, it says so and the script goes on (heldout then evaluates the shipped actor).
 select_pick() {
@@ -21,7 +21,7 @@ select_pick() {
   shift 3
   mkdir -p "$OUT/runs/shipped/curve"
   cp "$SHIPPED" "$OUT/runs/shipped/curve/policy_0000000000.onnx"
-  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "$OUT/runs/$run" --out "$curve" --every 3
+  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "$OUT/runs/$run" --out "$curve" --every "${EVERY:-3}"
   "$PY" scripts/pick_actor.py "$curve/curve.csv" --runs "$run" --out "$pick" "$@" \
     || echo "select: no actor of runs/$run was picked"
 }
