@@ -13,6 +13,7 @@ whether the reward already prices illegal contacts above clean landings, not how
 from __future__ import annotations
 
 import argparse
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,7 @@ def main() -> None:
         overrides[name] = float(value)
     config = EnvConfig(stage=2, num_envs=args.envs, threads=2, seed=args.seed,
                        reward=RewardConfig(weights=reward_weights(overrides)))
-    env = make_env(config, args.init_dir, Path("/tmp/reward_by_outcome"))
+    env = make_env(config, args.init_dir, Path(tempfile.mkdtemp(prefix="reward_by_outcome_")))
     session = ort.InferenceSession(str(args.actor))
     obs_name = session.get_inputs()[0].name
     names = list(REWARD_TERMS)
