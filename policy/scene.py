@@ -51,7 +51,11 @@ def stage_scene_xml(stage: int, work_dir: Path | None = None) -> Path:
     raise FalldataError(f"stage must be 1 or 2, got {stage}")
 
 
-def stage_robot(stage: int, work_dir: Path | None = None, xml: Path | None = None) -> RobotModel:
+def stage_robot(stage: int, work_dir: Path | None = None, xml: Path | None = None,
+                floor_gaps: bool = True) -> RobotModel:
     """The instrumented robot (falldata.sim.robot.build_robot) of a stage, PD gains of holosoma's ppo,
-    with the touch sensors the protective env measures part forces by (policy.vulnerability.PartTouch)."""
-    return build_robot(NominalPolicy("ppo").contract, xml or stage_scene_xml(stage, work_dir), touch_sensors=True)
+    with the touch sensors the protective env measures part forces by (policy.vulnerability.PartTouch)
+    and, with `floor_gaps`, the protected parts' floor-gap sensors (r_protected_clearance; not for the
+    Warp engine, which would count them as contacts)."""
+    return build_robot(NominalPolicy("ppo").contract, xml or stage_scene_xml(stage, work_dir), touch_sensors=True,
+                       floor_gap_sensors=floor_gaps)

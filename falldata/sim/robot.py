@@ -96,8 +96,8 @@ class RobotModel:
     geom_touch_adr: dict[int, np.ndarray] = field(default_factory=dict)
     #: With `touch_sensors`: found + force of the strongest contact between two robot links, [4].
     self_contact_adr: np.ndarray | None = None
-    #: With `touch_sensors` and a FLOOR_GEOM in the scene: each protected geom's signed distance to
-    #: the floor plane (m, capped at FLOOR_GAP_CUTOFF_M), {geom id: sensordata address}.
+    #: With `floor_gap_sensors` and a FLOOR_GEOM in the scene: each protected geom's signed distance
+    #: to the floor plane (m, capped at FLOOR_GAP_CUTOFF_M), {geom id: sensordata address}.
     geom_floor_gap_adr: dict[int, int] = field(default_factory=dict)
 
     @property
@@ -210,11 +210,13 @@ FLOOR_GEOM = "floor"
 FLOOR_GAP_CUTOFF_M = 0.5
 
 
-def _add_touch_sensors(spec: mujoco.MjSpec, body_names, protected_geoms) -> None:
+def _add_touch_sensors(spec: mujoco.MjSpec, body_names, protected_geoms, floor_gaps: bool = False) -> None:
     """Contact count and net force of all contacts of each body and protected geom (dim 4): with
     no reference object a sensor matches contacts with anything, other robot links included.
-    With a FLOOR_GEOM, also each protected geom's signed distance to it (dim 1; MuJoCo's
-    collision distance of the geom's convex hull, computed in C every step like the contacts)."""
+    With `floor_gaps` and a FLOOR_GEOM, also each protected geom's signed distance to it (dim 1;
+    MuJoCo's collision distance of the geom's convex hull, computed in C every step like the
+    contacts). MuJoCo Warp puts what these sensors collide into its contact list, so models for
+    the Warp engine go without them."""
     def add(name: str, objtype, objname: str) -> None:
         spec.add_sensor(name=name, type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=objtype, objname=objname,
                         intprm=[_contact_dataspec("found force"), 3, 1])
@@ -229,7 +231,7 @@ def _add_touch_sensors(spec: mujoco.MjSpec, body_names, protected_geoms) -> None
     spec.add_sensor(name="self_contact_max", type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=mujoco.mjtObj.mjOBJ_XBODY,
                     objname=root, reftype=mujoco.mjtObj.mjOBJ_XBODY, refname=root,
                     intprm=[_contact_dataspec("found force"), 2, 1])     # reduce = max force, 1 slot
-    if any(g.name == FLOOR_GEOM for g in spec.geoms):
+    if floor_gaps and any(g.name == FLOOR_GEOM for g in spec.geoms):
         for geoms in protected_geoms.values():
             for geom in geoms:
                 spec.add_sensor(name=f"floorgap_{geom}", type=mujoco.mjtSensor.mjSENS_GEOMDIST,
@@ -261,9 +263,11 @@ def _contact_dataspec(fields: str) -> int:
 _BUILT: dict[tuple, RobotModel] = {}
 
 
-def build_robot(policy: PolicyContract, xml_path: Path | None = None, touch_sensors: bool = False) -> RobotModel:
+def build_robot(policy: PolicyContract, xml_path: Path | None = None, touch_sensors: bool = False,
+                floor_gap_sensors: bool = False) -> RobotModel:
     """The instrumented model for `policy` from `xml_path` (default: Menagerie G1); with
-    `touch_sensors`, also the all-contacts sensors of RobotModel.body_touch_adr (the protective env's).
+    `touch_sensors`, also the all-contacts sensors of RobotModel.body_touch_adr (the protective env's),
+    and with `floor_gap_sensors` as well the protected geoms' floor gaps (RobotModel.geom_floor_gap_adr).
 
     Compiled once per process and input (~1 s); every call returns its own copy (~0.06 s), so
     that no caller sees another's edits."""
@@ -271,15 +275,17 @@ def build_robot(policy: PolicyContract, xml_path: Path | None = None, touch_sens
     try:
         stat = xml_path.stat()
     except OSError:
-        return _compile_robot(policy, xml_path, touch_sensors)   # its error message is _compile_robot's
+        return _compile_robot(policy, xml_path, touch_sensors, floor_gap_sensors)   # its error message is _compile_robot's
     key = (str(xml_path.resolve()), stat.st_mtime_ns, stat.st_size, policy.sha256, policy.dof_names,
-           policy.kp.tobytes(), policy.kd.tobytes(), np.asarray(policy.default_joint_pos).tobytes(), touch_sensors)
+           policy.kp.tobytes(), policy.kd.tobytes(), np.asarray(policy.default_joint_pos).tobytes(), touch_sensors,
+           floor_gap_sensors)
     if key not in _BUILT:
-        _BUILT[key] = _compile_robot(policy, xml_path, touch_sensors)
+        _BUILT[key] = _compile_robot(policy, xml_path, touch_sensors, floor_gap_sensors)
     return copy.deepcopy(_BUILT[key])
 
 
-def _compile_robot(policy: PolicyContract, xml_path: Path, touch_sensors: bool = False) -> RobotModel:
+def _compile_robot(policy: PolicyContract, xml_path: Path, touch_sensors: bool = False,
+                   floor_gap_sensors: bool = False) -> RobotModel:
     spec = _load_spec(xml_path)
     try:
         base_hash = model_hash(spec.copy().compile() if hasattr(spec, "copy") else spec.compile())
@@ -307,7 +313,7 @@ def _compile_robot(policy: PolicyContract, xml_path: Path, touch_sensors: bool =
     _add_trip_slots(spec)
     _add_sensors(spec, robot_bodies, protected, policy.dof_names)
     if touch_sensors:
-        _add_touch_sensors(spec, robot_bodies, protected)
+        _add_touch_sensors(spec, robot_bodies, protected, floor_gaps=floor_gap_sensors)
     try:
         model = spec.compile()
     except Exception as exc:
