@@ -105,7 +105,7 @@ def main() -> None:
     wp, mjw = import_warp()
     device = args.device or default_device()
     name = wp.get_device(device).name if device != "cpu" else "Warp CPU device"
-    robot = stage_robot(2, floor_gaps=False)       # the Warp engine takes no floor-gap sensors
+    robot = stage_robot(2)
     pool = stage_one_pool(robot, args.states, 0, default_joint_pos(robot))
     print(f"{len(pool)} falling states, Stage II G1; MuJoCo Warp {mjw.__version__} on {device} ({name})")
 

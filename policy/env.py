@@ -110,6 +110,9 @@ class FallEnv:
             raise FalldataError("the init-state pool is empty")
         if robot.n_joints != PROTECTIVE_ACTION_DIM:
             raise FalldataError(f"the protective policy drives {PROTECTIVE_ACTION_DIM} joints, robot has {robot.n_joints}")
+        if config.reward.weights.protected_clearance != 0.0 and not robot.geom_floor_gap_adr:
+            raise FalldataError("the protected_clearance reward term needs the robot's floor-gap sensors: "
+                                "build it with policy.scene.stage_robot(..., floor_gaps=True) (make_env does)")
         self.config, self.pool, self.robot = config, pool, robot
         self.cfg = asdict(config)
         self.num_envs = n = config.num_envs

@@ -15,7 +15,8 @@ from policy.scene import stage_robot
 def make_env(config: EnvConfig, init_dir: Path | None, work_dir: Path, stage_one_states: int = 4096) -> FallEnv:
     """A FallEnv on `config.stage`'s scene: stage 2 from the init-state set `init_dir`,
     stage 1 from `stage_one_states` random near-default states."""
-    robot = stage_robot(config.stage, work_dir, floor_gaps=config.backend != "warp")
+    # The floor-gap sensors only where their term is on: they cost every step, and the Warp env refuses it.
+    robot = stage_robot(config.stage, work_dir, floor_gaps=config.reward.weights.protected_clearance != 0.0)
     if config.stage == 2:
         if init_dir is None:
             raise FalldataError("stage 2 trains from an init-state set: give init_dir")

@@ -52,10 +52,10 @@ def stage_scene_xml(stage: int, work_dir: Path | None = None) -> Path:
 
 
 def stage_robot(stage: int, work_dir: Path | None = None, xml: Path | None = None,
-                floor_gaps: bool = True) -> RobotModel:
+                floor_gaps: bool = False) -> RobotModel:
     """The instrumented robot (falldata.sim.robot.build_robot) of a stage, PD gains of holosoma's ppo,
     with the touch sensors the protective env measures part forces by (policy.vulnerability.PartTouch)
-    and, with `floor_gaps`, the protected parts' floor-gap sensors (r_protected_clearance; not for the
-    Warp engine, which would count them as contacts)."""
+    and, with `floor_gaps`, the protected parts' floor-gap sensors (what r_protected_clearance reads;
+    not for the Warp engine, which would count them as contacts)."""
     return build_robot(NominalPolicy("ppo").contract, xml or stage_scene_xml(stage, work_dir), touch_sensors=True,
                        floor_gap_sensors=floor_gaps)

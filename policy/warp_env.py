@@ -63,7 +63,7 @@ class WarpFallEnv(FallEnv):
 
     def __init__(self, config: EnvConfig, pool: InitPool, robot: RobotModel, warp: WarpConfig = WarpConfig()):
         if config.reward.weights.protected_clearance != 0.0:
-            # Its floor gaps come from sensordata, which this engine does not bring back per substep.
+            # Its floor gaps come from geom-distance sensors, which MuJoCo Warp counts as contacts.
             raise FalldataError("the protected_clearance reward term runs on the CPU backend only; "
                                 "train with --backend cpu or without that weight")
         self.warp_config = warp

@@ -28,14 +28,14 @@
 DEFAULT_STEPS="train select data heldout"
 . "$(dirname "$0")/finetune_steps.sh" "$@"
 RUN=${RUN:-clearance}
-LR_FLAG=()
-[[ -n "${ACTOR_LR:-}" ]] && LR_FLAG=(--actor-start-lr "$ACTOR_LR")
-[[ -n "${REWARD_SCALE:-}" ]] && LR_FLAG+=(--reward-scale "$REWARD_SCALE")
+EXTRA_FLAGS=()
+[[ -n "${ACTOR_LR:-}" ]] && EXTRA_FLAGS+=(--actor-start-lr "$ACTOR_LR")
+[[ -n "${REWARD_SCALE:-}" ]] && EXTRA_FLAGS+=(--reward-scale "$REWARD_SCALE")
 
 if has train; then
   "$FD" train-policy --out "$OUT/runs/$RUN" --stage 2 --init "$OUT/init_fit" --init-actor "$SHIPPED" \
     --init-std 0.5 --critic-warmup "${WARMUP:-50}" --envs "${ENVS:-128}" --workers 2 --iterations 5000 \
     --max-minutes "${MINUTES:-45}" --seed "${SEED:-13}" --entropy-coef 0 --reward-weight torque=-0.5 --reward-weight joint=-0.25 \
-    --reward-weight peak_torque=-3 --reward-weight protected_touch=-1 --reward-weight protected_clearance="${WEIGHT:--1}" "${LR_FLAG[@]}"
+    --reward-weight peak_torque=-3 --reward-weight protected_touch=-1 --reward-weight protected_clearance="${WEIGHT:--1}" "${EXTRA_FLAGS[@]}"
 fi
 gated_steps "$RUN" "$OUT/curve_select_$RUN" "$OUT/pick_$RUN.onnx" heldout7 20261225

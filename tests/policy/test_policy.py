@@ -186,9 +186,9 @@ def test_floor_gap_sensors_measure_the_protected_geoms_distance_to_the_floor():
     from falldata.sim.robot import FLOOR_GAP_CUTOFF_M
     from policy.vulnerability import PartTouch
 
-    robot = stage_robot(2)
+    robot = stage_robot(2, floor_gaps=True)
     model = robot.model
-    assert len(robot.geom_floor_gap_adr) == 3
+    assert len(robot.geom_floor_gap_adr) == 3 and not stage_robot(2).geom_floor_gap_adr
     floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -751,3 +751,10 @@ def test_reward_scale_multiplies_the_step_reward_ppo_sees_and_leaves_the_logged_
     assert (full < 0).any()
     np.testing.assert_allclose(scaled, 0.02 * full, rtol=1e-5)
     assert scaled_log == full_log
+
+
+def test_the_clearance_term_refuses_a_robot_without_floor_gap_sensors(capsule_robot, pool):
+    assert not capsule_robot.geom_floor_gap_adr
+    weights = replace(RewardConfig().weights, protected_clearance=-1.0)
+    with pytest.raises(FalldataError, match="floor-gap sensors"):
+        FallEnv(replace(quiet_config(), reward=RewardConfig(weights=weights)), pool, capsule_robot)

@@ -34,7 +34,7 @@ CPU_DEVICE = WarpConfig(device="cpu")
 
 @pytest.fixture(scope="module")
 def g1():
-    return stage_robot(2, floor_gaps=False)      # MuJoCo Warp would count the floor-gap sensors as contacts
+    return stage_robot(2)
 
 
 def standing(g1, height_m: float) -> mujoco.MjData:
