@@ -28,12 +28,8 @@ if has train; then
     --reward-weight protected_touch=-1 --reward-weight protected_clearance=-1
 fi
 if has select; then
-  mkdir -p "$OUT/runs/shipped/curve"
-  cp "$SHIPPED" "$OUT/runs/shipped/curve/policy_0000000000.onnx"
-  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "$OUT/runs/clearance_big" \
-    "$OUT/runs/clearance_big2" --out "$OUT/curve_select_clearance_big"
-  "$PY" scripts/pick_actor.py "$OUT/curve_select_clearance_big/curve.csv" --runs clearance_big clearance_big2 \
-    --out "$PICK" --illegal-gate --only-if-better || echo "select: no actor was picked"
+  EVERY=1 select_pick "clearance_big clearance_big2" "$OUT/curve_select_clearance_big" "$PICK" \
+    --illegal-gate --only-if-better
 fi
 if has data; then
   heldout_data heldout7 20261225

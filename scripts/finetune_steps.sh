@@ -12,18 +12,23 @@ PY=${PYTHON:-.venv/bin/python}
 SHIPPED=${SHIPPED:-policy/pretrained/policy.onnx}
 has() { [[ " $STEPS " == *" $1 "* ]]; }
 
-# select_pick RUN CURVE_DIR PICK_ONNX [pick_actor.py flags]: every third save interval's actor of
-# runs/RUN (every EVERY-th, if set; and its last), with the shipped actor as the curve's first row, on the selection
-# states against damping mode; then the fixed rule of scripts/pick_actor.py. When the rule
-# picks nothing, it says so and the script goes on (heldout then evaluates the shipped actor).
+# select_pick RUNS CURVE_DIR PICK_ONNX [pick_actor.py flags]: every third save interval's actor of
+# runs/RUN for each RUN of RUNS (one name, or several quoted: "a b" for a run and its continuation;
+# every EVERY-th, if set; and each run's last), with the shipped actor as the curve's first row, on
+# the selection states against damping mode; then the fixed rule of scripts/pick_actor.py over
+# them all. When the rule picks nothing, it says so and the script goes on (heldout then evaluates
+# the shipped actor).
 select_pick() {
-  local run=$1 curve=$2 pick=$3
+  local -a runs
+  read -r -a runs <<< "$1"
+  local curve=$2 pick=$3
   shift 3
   mkdir -p "$OUT/runs/shipped/curve"
   cp "$SHIPPED" "$OUT/runs/shipped/curve/policy_0000000000.onnx"
-  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "$OUT/runs/$run" --out "$curve" --every "${EVERY:-3}"
-  "$PY" scripts/pick_actor.py "$curve/curve.csv" --runs "$run" --out "$pick" "$@" \
-    || echo "select: no actor of runs/$run was picked"
+  "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "${runs[@]/#/$OUT/runs/}" --out "$curve" \
+    --every "${EVERY:-3}"
+  "$PY" scripts/pick_actor.py "$curve/curve.csv" --runs "${runs[@]}" --out "$pick" "$@" \
+    || echo "select: no actor of runs/$1 was picked"
 }
 
 # heldout_data NAME SEED: a new 2,048-episode dataset OUT/NAME_ds and its first-alarm states

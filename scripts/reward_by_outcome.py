@@ -17,9 +17,9 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import torch
 
+from falldata.protect.controllers import OnnxController
 from policy.config import EnvConfig, RewardConfig, reward_weights
 from policy.make_env import make_env
 from policy.rewards import REWARD_TERMS
@@ -42,15 +42,14 @@ def main() -> None:
     config = EnvConfig(stage=2, num_envs=args.envs, threads=2, seed=args.seed,
                        reward=RewardConfig(weights=reward_weights(overrides)))
     env = make_env(config, args.init_dir, Path(tempfile.mkdtemp(prefix="reward_by_outcome_")))
-    session = ort.InferenceSession(str(args.actor))
-    obs_name = session.get_inputs()[0].name
+    actor = OnnxController(args.actor)      # the protective contract's checks and its batched call
     names = list(REWARD_TERMS)
     touch = names.index("protected_touch")
     per_episode = np.zeros((args.envs, len(names)))      # weighted, summed over the episode
     illegal = np.zeros(args.envs, dtype=bool)
     obs = env.reset()
     for _ in range(config.episode_steps):
-        action = session.run(None, {obs_name: obs["policy"].numpy().astype(np.float32)})[0]
+        action = actor.act_batch(obs["policy"].numpy())
         obs, *_ = env.step(torch.as_tensor(action))
         per_episode += env.penalties * env.weights
         illegal |= env.penalties[:, touch] > 0
