@@ -19,7 +19,11 @@
 #     MINUTES (default 45), into OUT_DIR/runs/RUN (default clearance); ACTOR_LR, if set, is
 #     --actor-start-lr (the learning rate when the actor first trains, after the warm-up), and
 #     REWARD_SCALE, if set, --reward-scale (the factor on the step reward PPO sees); ENVS (default
-#     128) and WARMUP (critic warm-up iterations, default 50) for larger PPO batches;
+#     128) and WARMUP (critic warm-up iterations, default 50) for larger PPO batches; ITERATIONS
+#     (default 5000, the warm-up's included) to stop at an iteration count rather than MINUTES.
+#     WEIGHT=0 is the ablation without the term (and without the floor-gap sensors): run D's
+#     settings without it, RUN=noclear_big WEIGHT=0 ENVS=1024 WARMUP=6 ACTOR_LR=1e-5
+#     REWARD_SCALE=0.02 ITERATIONS=156 MINUTES=40, the same 156 iterations as D;
 #   - select: tau_continue.sh's rule, fixed before the run (scripts/pick_actor.py --illegal-gate
 #     --only-if-better), on the selection states;
 #   - data: a new held-out dataset, seed 20261225 (2,048 episodes, never generated: noise_finetune.sh
@@ -34,7 +38,7 @@ EXTRA_FLAGS=()
 
 if has train; then
   "$FD" train-policy --out "$OUT/runs/$RUN" --stage 2 --init "$OUT/init_fit" --init-actor "$SHIPPED" \
-    --init-std 0.5 --critic-warmup "${WARMUP:-50}" --envs "${ENVS:-128}" --workers 2 --iterations 5000 \
+    --init-std 0.5 --critic-warmup "${WARMUP:-50}" --envs "${ENVS:-128}" --workers 2 --iterations "${ITERATIONS:-5000}" \
     --max-minutes "${MINUTES:-45}" --seed "${SEED:-13}" --entropy-coef 0 --reward-weight torque=-0.5 --reward-weight joint=-0.25 \
     --reward-weight peak_torque=-3 --reward-weight protected_touch=-1 --reward-weight protected_clearance="${WEIGHT:--1}" "${EXTRA_FLAGS[@]}"
 fi
