@@ -4,7 +4,7 @@
 # of the shipped actor whose PPO learning rate left the schedule's 1e-5 floor (to ~2.5e-4) and whose
 # training return improved, when its 30 minutes ran out (policy/pretrained/README.md).
 #
-#   scripts/clearance_continue.sh OUT_DIR [STEP...]     steps: train select data heldout (default: all)
+#   scripts/clearance_continue.sh OUT_DIR [STEP...]     steps: train select data heldout curve (default: all)
 #
 # CHAIN (default "clearance_big clearance_big2") names D and its continuations in order, each under
 # OUT_DIR/runs; the last is the one to train. SEED (default 14) is its seed; the 2026-12-25 legs were
@@ -17,10 +17,13 @@
 #   - select: every save interval's actor of every run of the chain, with the shipped actor as the
 #     curve's first row, on the selection states against damping mode; the rule fixed before the
 #     run, scripts/pick_actor.py --illegal-gate --only-if-better over them all;
-#   - data: a new held-out dataset, seed 20261225 (2,048 episodes, never generated before), and its
+#   - data: a new held-out dataset, seed 20261225 (2,048 episodes; first generated 2026-12-25 for this chain), and its
 #     first-alarm states under the same predictor;
-#   - heldout: damping, the shipped actor and the pick on those states.
-DEFAULT_STEPS="train select data heldout"
+#   - heldout: damping, the shipped actor and the pick on those states;
+#   - curve: every third save interval's actor of each run of the chain (and its last), with the
+#     shipped actor first, on those held-out states against damping mode: the held-out learning
+#     curve, reported after the select step, nothing chosen on it.
+DEFAULT_STEPS="train select data heldout curve"
 . "$(dirname "$0")/finetune_steps.sh" "$@"
 read -r -a CHAIN <<< "${CHAIN:-clearance_big clearance_big2}"
 (( ${#CHAIN[@]} >= 2 )) || { echo "CHAIN needs D and at least one continuation" >&2; exit 2; }
@@ -41,4 +44,9 @@ if has data; then
 fi
 if has heldout; then
   heldout_eval heldout7 "$PICK"
+fi
+if has curve; then
+  read -r -a RUN_DIRS <<< "${CHAIN[*]/#/$OUT/runs/}"
+  "$PY" scripts/policy_curve.py "$OUT/init_heldout7_first" "$OUT/runs/shipped" "${RUN_DIRS[@]}" \
+    --out "$OUT/curve_heldout7_clearance_big" --every 3
 fi

@@ -26,8 +26,9 @@
 #     REWARD_SCALE=0.02 ITERATIONS=156 MINUTES=40, the same 156 iterations as D;
 #   - select: tau_continue.sh's rule, fixed before the run (scripts/pick_actor.py --illegal-gate
 #     --only-if-better), on the selection states;
-#   - data: a new held-out dataset, seed 20261225 (2,048 episodes, never generated: noise_finetune.sh
-#     had reserved it and picked nothing), and its first-alarm states under the same predictor;
+#   - data: a new held-out dataset, seed 20261225 (2,048 episodes; noise_finetune.sh had reserved it
+#     and picked nothing; since 2026-12-25 it reports clearance_continue.sh's pick), and its
+#     first-alarm states under the same predictor;
 #   - heldout: damping, the shipped actor and the pick on those states.
 DEFAULT_STEPS="train select data heldout"
 . "$(dirname "$0")/finetune_steps.sh" "$@"
