@@ -9,7 +9,7 @@
 # CHAIN (default "clearance_big clearance_big2") names D and its continuations in order, each under
 # OUT_DIR/runs; the last is the one to train. SEED (default 14) is its seed; the 2026-12-25 legs were
 # clearance_big2 (seed 14, MINUTES=25) and clearance_big3 (CHAIN="clearance_big clearance_big2
-# clearance_big3" SEED=15 MINUTES=70).
+# clearance_big3" SEED=15 MINUTES=55).
 #   - train: `train-policy --resume` the chain's second-to-last run's final.pt (its actor, critic and
 #     Adam state), the same weights, envs and reward scale, --actor-start-lr 2.5e-4 (where D's
 #     schedule was, and stayed), MINUTES (default 25) more, into the chain's last run (env steps count
@@ -17,8 +17,8 @@
 #   - select: every save interval's actor of every run of the chain, with the shipped actor as the
 #     curve's first row, on the selection states against damping mode; the rule fixed before the
 #     run, scripts/pick_actor.py --illegal-gate --only-if-better over them all;
-#   - data: a new held-out dataset, seed 20261225 (2,048 episodes; first generated 2026-12-25 for this chain), and its
-#     first-alarm states under the same predictor;
+#   - data: a new held-out dataset, seed 20261225 (2,048 episodes; first generated 2026-12-25 for
+#     this chain), and its first-alarm states under the same predictor;
 #   - heldout: damping, the shipped actor and the pick on those states;
 #   - curve: every third save interval's actor of each run of the chain (and its last), with the
 #     shipped actor first, on those held-out states against damping mode: the held-out learning
@@ -46,7 +46,6 @@ if has heldout; then
   heldout_eval heldout7 "$PICK"
 fi
 if has curve; then
-  read -r -a RUN_DIRS <<< "${CHAIN[*]/#/$OUT/runs/}"
-  "$PY" scripts/policy_curve.py "$OUT/init_heldout7_first" "$OUT/runs/shipped" "${RUN_DIRS[@]}" \
+  "$PY" scripts/policy_curve.py "$OUT/init_heldout7_first" "$OUT/runs/shipped" "${CHAIN[@]/#/$OUT/runs/}" \
     --out "$OUT/curve_heldout7_clearance_big" --every 3
 fi

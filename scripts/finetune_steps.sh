@@ -28,7 +28,7 @@ select_pick() {
   "$PY" scripts/policy_curve.py "$OUT/init_select" "$OUT/runs/shipped" "${runs[@]/#/$OUT/runs/}" --out "$curve" \
     --every "${EVERY:-3}"
   "$PY" scripts/pick_actor.py "$curve/curve.csv" --runs "${runs[@]}" --out "$pick" "$@" \
-    || echo "select: no actor of runs/$1 was picked"
+    || echo "select: no actor of ${runs[*]} was picked"
 }
 
 # heldout_data NAME SEED: a new 2,048-episode dataset OUT/NAME_ds and its first-alarm states
